@@ -1,0 +1,34 @@
+"""Shared fixtures. Tests write only to tmp_path; GPU tests are marked `gpu` and skipped without CUDA."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+
+def pytest_collection_modifyitems(config, items):
+    if torch.cuda.is_available():
+        return
+    skip = pytest.mark.skip(reason="needs CUDA")
+    for item in items:
+        if "gpu" in item.keywords:
+            item.add_marker(skip)
+
+
+@pytest.fixture
+def blocky_frame():
+    """An image with 3 flat colour regions and matching 2-scale features (scale 1 blends towards region 0)."""
+    rng = np.random.default_rng(0)
+    h, w, d = 48, 64, 16
+    regions = np.zeros((h, w), dtype=np.int64)
+    regions[:, 32:] = 1
+    regions[30:, :] = 2
+    colours = np.array([[200, 30, 30], [30, 200, 30], [30, 30, 200]], dtype=np.uint8)
+    image = colours[regions]
+    emb = rng.normal(size=(3, d)).astype(np.float32)
+    emb /= np.linalg.norm(emb, axis=1, keepdims=True)
+    f0 = emb[regions] + 0.02 * rng.normal(size=(h, w, d)).astype(np.float32)
+    f1 = 0.5 * emb[regions] + 0.5 * emb[0] + 0.02 * rng.normal(size=(h, w, d)).astype(np.float32)
+    features = np.stack([f0, f1]).astype(np.float32)
+    return image, regions, emb, features

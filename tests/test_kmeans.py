@@ -1,0 +1,134 @@
+import pytest
+import torch
+
+from vqff_ns.quantize.kmeans import KMeansConfig, SphericalKMeans, assign, num_clusters, spherical_kmeans
+from vqff_ns.quantize.local import normalize
+
+
+def clustered(groups=3, k=10, n=600, d=32, noise=0.05, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    centres = normalize(torch.randn(groups, k, d, generator=g))
+    truth = torch.randint(k, (groups, n), generator=g)
+    x = torch.gather(centres, 1, truth[..., None].expand(-1, -1, d)) + noise * torch.randn(groups, n, d, generator=g)
+    return normalize(x), truth, centres
+
+
+def purity(assignments, truth, k):
+    total = 0
+    for c in range(assignments.max() + 1):
+        members = truth[assignments == c]
+        if len(members):
+            total += torch.bincount(members, minlength=k).max().item()
+    return total / len(truth)
+
+
+def test_recovers_separated_clusters():
+    x, truth, _ = clustered()
+    result = spherical_kmeans(x, 10)
+    assert result.codebook.shape == (3, 10, 32)
+    assert torch.allclose(result.codebook.norm(dim=-1), torch.ones(3, 10), atol=1e-5)
+    for gi in range(3):
+        assert purity(result.assignments[gi], truth[gi], 10) > 0.98
+    assert (result.objective > 0.95).all()
+
+
+def test_deterministic_under_seed():
+    x, _, _ = clustered()
+    a = spherical_kmeans(x, 8, KMeansConfig(seed=3))
+    b = spherical_kmeans(x, 8, KMeansConfig(seed=3))
+    assert torch.equal(a.assignments, b.assignments) and torch.equal(a.codebook, b.codebook)
+
+
+def test_round_trip_and_consistency():
+    x, _, _ = clustered(groups=2)
+    km = SphericalKMeans(10)
+    objective = km.fit(x)
+    idx = km.encode(x)
+    decoded = km.decode(idx)
+    assert torch.equal(decoded, torch.gather(km.codebook, 1, idx[..., None].expand(-1, -1, 32)))
+    # The objective is the mean cosine of each input to its decoded centre.
+    assert torch.allclose((decoded * x).sum(-1).mean(1), objective, atol=1e-5)
+    # 2D input = one group.
+    km2 = SphericalKMeans(5)
+    km2.fit(x[0])
+    assert km2.encode(x[0]).shape == (600,)
+    assert km2.decode(km2.encode(x[0])).shape == (600, 32)
+
+
+def test_lloyd_improves_over_seeding():
+    x, _, _ = clustered(noise=0.4, k=20)
+    seeded = spherical_kmeans(x, 20, KMeansConfig(max_iters=0))
+    fitted = spherical_kmeans(x, 20)
+    assert (fitted.objective >= seeded.objective - 1e-6).all()
+    assert fitted.objective.mean() > seeded.objective.mean()
+
+
+def test_random_init_and_kmeanspp_both_work():
+    x, _, _ = clustered()
+    plus = spherical_kmeans(x, 10, KMeansConfig(init="kmeans++")).objective
+    rand = spherical_kmeans(x, 10, KMeansConfig(init="random")).objective
+    assert rand.mean() > 0.75  # random seeding may merge clusters; it must still run to a sane optimum
+    assert plus.mean() >= rand.mean()
+
+
+def test_duplicates_and_k_equals_n_leave_no_empty_cluster():
+    x = normalize(torch.randn(1, 5, 8)).repeat(1, 4, 1)  # 20 points, 5 distinct
+    result = spherical_kmeans(x, 5)
+    assert torch.allclose(result.objective, torch.ones(1), atol=1e-5)
+    y = normalize(torch.randn(1, 12, 8))
+    full = spherical_kmeans(y, 12)
+    assert len(torch.unique(full.assignments)) == 12
+    assert torch.allclose(full.objective, torch.ones(1), atol=1e-5)
+
+
+def test_chunked_assignment_equals_unchunked():
+    x, _, centres = clustered()
+    a, sa = assign(x, centres, max_block_elements=1 << 30)
+    b, sb = assign(x, centres, max_block_elements=7)
+    assert torch.equal(a, b) and torch.allclose(sa, sb)
+
+
+def test_num_clusters_and_errors():
+    assert num_clusters(1000, 0.05) == 50
+    assert num_clusters(10, 0.05) == 1
+    assert num_clusters(21, 0.05) == 2
+    with pytest.raises(ValueError, match="alpha"):
+        num_clusters(10, 0.0)
+    with pytest.raises(ValueError, match="k must be"):
+        spherical_kmeans(torch.randn(4, 3), 5)
+    with pytest.raises(ValueError, match="no vectors"):
+        spherical_kmeans(torch.randn(1, 0, 3), 1)
+    with pytest.raises(ValueError, match="init"):
+        KMeansConfig(init="bogus")  # type: ignore[arg-type]
+    with pytest.raises(RuntimeError, match="not fitted"):
+        SphericalKMeans(3).encode(torch.randn(4, 3))
+
+
+def test_faiss_backend_matches_torch_objective():
+    pytest.importorskip("faiss")
+    x, _, _ = clustered()
+    ours = spherical_kmeans(x, 10)
+    theirs = spherical_kmeans(x, 10, KMeansConfig(backend="faiss"))
+    assert torch.allclose(ours.objective, theirs.objective, atol=0.02)
+
+
+def test_faiss_missing_is_a_clear_error():
+    try:
+        import faiss  # noqa: F401
+
+        pytest.skip("faiss is installed")
+    except ImportError:
+        pass
+    with pytest.raises(ImportError, match="faiss-cpu"):
+        spherical_kmeans(torch.randn(20, 4), 2, KMeansConfig(backend="faiss"))
+
+
+@pytest.mark.gpu
+def test_cuda_matches_cpu_objective_and_is_deterministic():
+    x, _, _ = clustered(groups=4, n=4000, k=30)
+    cpu = spherical_kmeans(x, 30)
+    gpu = spherical_kmeans(x.cuda(), 30)
+    gpu2 = spherical_kmeans(x.cuda(), 30)
+    assert torch.equal(gpu.assignments, gpu2.assignments)
+    # Compare objectives, not raw indices (seeding draws differ across devices, ties flip).
+    assert torch.allclose(cpu.objective, gpu.objective.cpu(), atol=0.01)

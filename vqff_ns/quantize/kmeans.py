@@ -1,0 +1,251 @@
+"""Spherical k-means, batched over independent groups (the scales of one frame batch), pure torch.
+
+Global quantization clusters the pooled local codebooks of a batch of frames, separately per scale. All scales of
+a batch pool the same number of vectors (superpixels are shared across scales), so the M problems run as one
+batched problem ``[G, n, D]``: assignment is a chunked batched matmul (memory stays bounded), the centre update is
+a scatter on CPU and a one-hot matmul on CUDA (deterministic, unlike float atomics). k-means++ seeding, empty
+clusters re-seeded with the worst-fit points, deterministic under a seed on a given device.
+
+Shaped like faiss / vector-quantize-pytorch: config apart from fitted state, ``fit(x) -> objective``,
+``encode(x) -> indices``, ``decode(indices) -> vectors``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from jaxtyping import Float, Int
+from torch import Tensor
+
+from vqff_ns.quantize.local import normalize
+
+
+@dataclass
+class KMeansConfig:
+    """Spherical k-means settings for global quantization."""
+
+    max_iters: int = 30
+    """Maximum Lloyd iterations."""
+    tol: float = 1e-5
+    """Stop when no group's mean cosine similarity improves by more than this between iterations."""
+    init: Literal["kmeans++", "random"] = "kmeans++"
+    """Seeding: greedy k-means++ (D^2 sampling on cosine distance) or k distinct random points."""
+    seed: int = 0
+    """Seed of the sampling generator; results are deterministic for a seed on a given device."""
+    max_block_elements: int = 1 << 25
+    """Upper bound on elements of one [G, rows, K] similarity block (bounds memory; 2^25 floats = 128 MiB)."""
+    backend: Literal["torch", "faiss"] = "torch"
+    """'torch' (CPU or CUDA, wherever the data is) or 'faiss' (optional package, CPU)."""
+
+    def __post_init__(self) -> None:
+        if self.max_iters < 0:
+            raise ValueError(f"max_iters must be >= 0, got {self.max_iters}")
+        if self.init not in ("kmeans++", "random"):
+            raise ValueError(f"unknown k-means init {self.init!r}; use 'kmeans++' or 'random'")
+        if self.backend not in ("torch", "faiss"):
+            raise ValueError(f"unknown k-means backend {self.backend!r}; use 'torch' or 'faiss'")
+
+
+@dataclass
+class KMeansResult:
+    """Fitted state of a batched spherical k-means."""
+
+    codebook: Float[Tensor, "G K D"]
+    """Unit-norm centres."""
+    assignments: Int[Tensor, "G n"]
+    """Index of each input's nearest centre (by cosine), consistent with ``codebook``."""
+    objective: Float[Tensor, " G"]
+    """Mean cosine similarity of each input to its centre, per group."""
+    iterations: int
+    """Lloyd iterations run."""
+
+
+def num_clusters(pooled_size: int, alpha: float) -> int:
+    """Codebook size of one global quantization: ``K = ceil(alpha * |C_pooled|)``, at least 1, at most n."""
+    if not 0 < alpha <= 1:
+        raise ValueError(f"alpha must be in (0, 1], got {alpha}")
+    return max(1, min(pooled_size, math.ceil(alpha * pooled_size)))
+
+
+def _rows_per_block(groups: int, k: int, n: int, max_block_elements: int) -> int:
+    return max(1, min(n, max_block_elements // max(1, groups * k)))
+
+
+def assign(
+    x: Float[Tensor, "G n D"], codebook: Float[Tensor, "G K D"], max_block_elements: int = 1 << 25
+) -> tuple[Int[Tensor, "G n"], Float[Tensor, "G n"]]:
+    """Nearest centre by cosine similarity (inputs and centres unit-norm), in row blocks of bounded memory.
+
+    Returns (indices [G, n], similarity to the chosen centre [G, n]).
+    """
+    g, n, _ = x.shape
+    k = codebook.shape[1]
+    rows = _rows_per_block(g, k, n, max_block_elements)
+    indices = torch.empty(g, n, dtype=torch.long, device=x.device)
+    best = torch.empty(g, n, dtype=x.dtype, device=x.device)
+    codebook_t = codebook.transpose(1, 2)
+    for start in range(0, n, rows):
+        sims = torch.bmm(x[:, start : start + rows], codebook_t)
+        best[:, start : start + rows], indices[:, start : start + rows] = sims.max(dim=2)
+    return indices, best
+
+
+def _centre_sums(
+    x: Float[Tensor, "G n D"], indices: Int[Tensor, "G n"], k: int, max_block_elements: int
+) -> tuple[Float[Tensor, "G K D"], Float[Tensor, "G K"]]:
+    g, n, d = x.shape
+    if x.device.type == "cuda":
+        # One-hot matmul: deterministic on CUDA (scatter_add with float atomics is not) and fast.
+        sums = torch.zeros(g, k, d, dtype=x.dtype, device=x.device)
+        rows = _rows_per_block(g, k, n, max_block_elements)
+        for start in range(0, n, rows):
+            idx = indices[:, start : start + rows]
+            one_hot = torch.zeros(g, idx.shape[1], k, dtype=x.dtype, device=x.device)
+            one_hot.scatter_(2, idx[..., None], 1.0)
+            sums.baddbmm_(one_hot.transpose(1, 2), x[:, start : start + rows])
+    else:
+        sums = torch.zeros(g, k, d, dtype=x.dtype, device=x.device)
+        sums.scatter_add_(1, indices[..., None].expand(g, n, d), x)
+    counts = torch.zeros(g, k, dtype=torch.long, device=x.device)
+    counts.scatter_add_(1, indices, torch.ones_like(indices))
+    return sums, counts
+
+
+def _seed_kmeanspp(x: Float[Tensor, "G n D"], k: int, generator: torch.Generator) -> Float[Tensor, "G K D"]:
+    """Greedy k-means++ (as scikit-learn): each step draws 2 + log(k) candidates by D^2 sampling and keeps the one
+    that lowers the potential most. Plain k-means++ often merges clusters when within-cluster spread is not tiny;
+    the extra candidates cost almost nothing since each step is one memory-bound [n, D] x [D, L] product."""
+    g, n, d = x.shape
+    trials = 2 + int(math.log(k)) if k > 1 else 1
+    centres = torch.empty(g, k, d, dtype=x.dtype, device=x.device)
+    groups = torch.arange(g, device=x.device)
+    first = torch.randint(n, (g,), generator=generator, device=x.device)
+    centres[:, 0] = x[groups, first]
+    # Cosine distance; proportional to squared Euclidean distance on the sphere, so this is D^2 sampling.
+    dist = (1.0 - torch.bmm(x, centres[:, :1].transpose(1, 2))[..., 0]).clamp_min_(0.0)
+    for j in range(1, k):
+        # The tiny floor keeps multinomial defined when every point coincides with a centre.
+        picks = torch.multinomial(dist + 1e-12, trials, replacement=True, generator=generator)  # [G, L]
+        candidates = x[groups[:, None], picks]  # [G, L, D]
+        cand_dist = (1.0 - torch.bmm(x, candidates.transpose(1, 2))).clamp_min_(0.0)  # [G, n, L]
+        new_dist = torch.minimum(dist[..., None], cand_dist)
+        best = new_dist.sum(dim=1).argmin(dim=1)  # [G]
+        centres[:, j] = candidates[groups, best]
+        dist = new_dist[groups, :, best]
+    return centres
+
+
+def _seed_random(x: Float[Tensor, "G n D"], k: int, generator: torch.Generator) -> Float[Tensor, "G K D"]:
+    g, n, _ = x.shape
+    picks = torch.stack([torch.randperm(n, generator=generator, device=x.device)[:k] for _ in range(g)])
+    return torch.gather(x, 1, picks[..., None].expand(-1, -1, x.shape[2]))
+
+
+def _reseed_empty(
+    centres: Float[Tensor, "G K D"], counts: Int[Tensor, "G K"], x: Float[Tensor, "G n D"], best: Float[Tensor, "G n"]
+) -> None:
+    """Moves each empty centre onto a distinct worst-fit input of its group (in place)."""
+    empty = counts == 0
+    for gi in torch.nonzero(empty.any(dim=1))[:, 0].tolist():
+        slots = torch.nonzero(empty[gi])[:, 0]
+        worst = torch.topk(best[gi], k=min(slots.numel(), best.shape[1]), largest=False).indices
+        centres[gi, slots[: worst.numel()]] = x[gi, worst]
+
+
+def _fit_faiss(x: Float[Tensor, "G n D"], k: int, config: KMeansConfig) -> Float[Tensor, "G K D"]:
+    try:
+        import faiss
+    except ImportError as e:
+        raise ImportError(
+            "k-means backend 'faiss' is not installed: run `pip install faiss-cpu` (or use backend 'torch')"
+        ) from e
+    centres = []
+    for gi in range(x.shape[0]):
+        data = x[gi].detach().float().cpu().contiguous().numpy()
+        km = faiss.Kmeans(data.shape[1], k, niter=max(1, config.max_iters), spherical=True, seed=config.seed)
+        km.train(data)
+        centres.append(torch.from_numpy(km.centroids.copy()))
+    return normalize(torch.stack(centres).to(device=x.device, dtype=x.dtype))
+
+
+def spherical_kmeans(x: Float[Tensor, "G n D"], k: int, config: KMeansConfig | None = None) -> KMeansResult:
+    """Batched spherical k-means: G independent problems of n unit vectors each, K centres per problem.
+
+    Args:
+        x: inputs (normalized here); a 2D [n, D] input is treated as one group.
+        k: centres per group, 1 <= k <= n.
+        config: settings; defaults to ``KMeansConfig()``.
+    """
+    config = config or KMeansConfig()
+    if x.ndim == 2:
+        x = x[None]
+    if x.ndim != 3:
+        raise ValueError(f"k-means input must be [G, n, D] or [n, D], got {tuple(x.shape)}")
+    g, n, _ = x.shape
+    if n == 0:
+        raise ValueError("k-means got no vectors to cluster")
+    if not 1 <= k <= n:
+        raise ValueError(f"k must be in [1, n={n}], got {k}")
+    x = normalize(x.float())
+    block = config.max_block_elements
+
+    if config.backend == "faiss":
+        centres = _fit_faiss(x, k, config)
+        indices, best = assign(x, centres, block)
+        return KMeansResult(centres, indices, best.mean(dim=1), config.max_iters)
+
+    generator = torch.Generator(device=x.device)
+    generator.manual_seed(config.seed)
+    centres = _seed_kmeanspp(x, k, generator) if config.init == "kmeans++" else _seed_random(x, k, generator)
+    indices, best = assign(x, centres, block)
+    objective = best.mean(dim=1)
+    iterations = 0
+    for iterations in range(1, config.max_iters + 1):  # noqa: B007 - the count is reported
+        sums, counts = _centre_sums(x, indices, k, block)
+        new_centres = torch.where(counts[..., None] > 0, normalize(sums), centres)
+        _reseed_empty(new_centres, counts, x, best)
+        centres = new_centres
+        indices, best = assign(x, centres, block)
+        new_objective = best.mean(dim=1)
+        converged = bool((new_objective - objective).max() <= config.tol)
+        objective = new_objective
+        if converged:
+            break
+    return KMeansResult(centres, indices, objective, iterations)
+
+
+class SphericalKMeans:
+    """A spherical k-means quantizer: config kept apart from fitted state (faiss-style)."""
+
+    def __init__(self, num_clusters: int, config: KMeansConfig | None = None) -> None:
+        self.num_clusters = num_clusters
+        self.config = config or KMeansConfig()
+        self.codebook: Float[Tensor, "G K D"] | None = None
+
+    def fit(self, x: Float[Tensor, "G n D"]) -> Float[Tensor, " G"]:
+        """Fits the codebook; returns the objective (mean cosine similarity per group)."""
+        result = spherical_kmeans(x, self.num_clusters, self.config)
+        self.codebook = result.codebook
+        return result.objective
+
+    def _fitted(self) -> Float[Tensor, "G K D"]:
+        if self.codebook is None:
+            raise RuntimeError("SphericalKMeans is not fitted: call fit(x) first")
+        return self.codebook
+
+    def encode(self, x: Float[Tensor, "G n D"]) -> Int[Tensor, "G n"]:
+        """Index of the nearest centre of each input."""
+        squeeze = x.ndim == 2
+        x = normalize((x[None] if squeeze else x).float())
+        indices, _ = assign(x, self._fitted(), self.config.max_block_elements)
+        return indices[0] if squeeze else indices
+
+    def decode(self, indices: Int[Tensor, "G n"]) -> Float[Tensor, "G n D"]:
+        """Centres for indices."""
+        codebook = self._fitted()
+        if indices.ndim == 1:
+            return codebook[0, indices]
+        return torch.gather(codebook, 1, indices[..., None].expand(-1, -1, codebook.shape[2]))

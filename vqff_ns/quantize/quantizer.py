@@ -1,0 +1,390 @@
+"""Multistage vector quantization of a stream of frames into a VQ-FF (paper Sec. 4.2, Fig. 2).
+
+Frames arrive in batches of B consecutive views. Per batch: superpixels on each RGB frame (shared by all scales and
+feature sets), local quantization (spherical mean per superpixel and scale), then global quantization (spherical
+k-means over the batch's pooled local codebooks, per scale, K = ceil(alpha * pooled size)). Each finished batch
+is written as a shard, so only one batch of feature maps is ever in memory and an interrupted run resumes from
+the last finished batch; the final file is assembled from the shards and appears atomically.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from jaxtyping import Float, Int, UInt8
+from numpy import ndarray
+from torch import Tensor
+
+from vqff_ns.quantize.kmeans import KMeansConfig, num_clusters, spherical_kmeans
+from vqff_ns.quantize.local import local_quantize
+from vqff_ns.quantize.superpixels import SuperpixelConfig, compute_superpixels, patch_labels, patch_size_for_segments
+from vqff_ns.vqff import FeatureSet, VQFeatureField, label_dtype, smallest_uint_dtype, write_atomic
+
+
+@dataclass
+class QuantizerConfig:
+    """Local + global quantization settings (defaults are the paper's)."""
+
+    superpixels: SuperpixelConfig = field(default_factory=SuperpixelConfig)
+    """Superpixel partition of each frame (local quantization regions)."""
+    local_quantizer: Literal["superpixel", "patch"] = "superpixel"
+    """'superpixel' (the method) or 'patch' (the paper's baseline: a regular grid)."""
+    patch_size: int | None = None
+    """Patch size for the 'patch' quantizer; None picks the size whose grid has about n_superpixels patches."""
+    alpha: float = 0.05
+    """Global codebook size as a fraction of the pooled local codebook size, K = ceil(alpha * |C_pooled|)."""
+    batch_size: int = 16
+    """Consecutive frames pooled into one global quantization (B)."""
+    kmeans: KMeansConfig = field(default_factory=KMeansConfig)
+    """Spherical k-means settings."""
+    device: str = "cpu"
+    """Where local and global quantization run ('cpu', 'cuda', 'cuda:1', ...)."""
+
+    def __post_init__(self) -> None:
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+        if not 0 < self.alpha <= 1:
+            raise ValueError(f"alpha must be in (0, 1], got {self.alpha}")
+        if self.local_quantizer not in ("superpixel", "patch"):
+            raise ValueError(f"unknown local quantizer {self.local_quantizer!r}; use 'superpixel' or 'patch'")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
+class FrameInput:
+    """One frame to quantize: its RGB image and its feature maps per feature set."""
+
+    name: str
+    """Frame name (image stem)."""
+    image: UInt8[ndarray, "H0 W0 3"]
+    """RGB image for superpixels, any resolution (resized to the feature maps')."""
+    features: dict[str, Float[Tensor, "M H W D"]]
+    """Feature maps per feature set; all sets share (H, W)."""
+    camera_to_world: Float[ndarray, "4 4"] | None = None
+    """Pose, if known."""
+
+
+@dataclass
+class QuantizedBatch:
+    """The compressed result of one batch of frames (what a shard holds)."""
+
+    frame_names: list[str]
+    labels: Int[ndarray, "B H W"]
+    counts: Int[ndarray, "B S"]
+    codebooks: dict[str, Float[ndarray, "M K D"]]
+    """Per feature set: the batch's global codebook at each scale (float16)."""
+    tables: dict[str, Int[ndarray, "B M S"]]
+    """Per feature set: code (within the batch's block of the scale) of each superpixel."""
+    camera_to_worlds: Float[ndarray, "B 4 4"] | None = None
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def to_tensors(self) -> dict[str, ndarray]:
+        out: dict[str, ndarray] = {"labels": self.labels, "counts": self.counts}
+        if self.camera_to_worlds is not None:
+            out["camera_to_worlds"] = self.camera_to_worlds.astype(np.float32)
+        for name in self.codebooks:
+            out[f"codebook/{name}"] = self.codebooks[name]
+            out[f"tables/{name}"] = self.tables[name]
+        return {k: np.ascontiguousarray(v) for k, v in out.items()}
+
+    @classmethod
+    def from_tensors(cls, tensors: dict[str, ndarray], meta: dict[str, Any]) -> QuantizedBatch:
+        names = meta["sets"]
+        return cls(
+            frame_names=list(meta["frame_names"]),
+            labels=tensors["labels"],
+            counts=tensors["counts"],
+            codebooks={n: tensors[f"codebook/{n}"] for n in names},
+            tables={n: tensors[f"tables/{n}"] for n in names},
+            camera_to_worlds=tensors.get("camera_to_worlds"),
+            timings=dict(meta.get("timings", {})),
+        )
+
+
+def frame_partition(
+    image: UInt8[ndarray, "H0 W0 3"], size: tuple[int, int], config: QuantizerConfig
+) -> tuple[Int[ndarray, "H W"], int]:
+    """Local quantization regions of one frame at the feature-map size: superpixels or the patch grid."""
+    if config.local_quantizer == "patch":
+        patch = config.patch_size or patch_size_for_segments(size[0], size[1], config.superpixels.n_superpixels)
+        return patch_labels(size[0], size[1], patch)
+    return compute_superpixels(image, config.superpixels, size=size)
+
+
+def quantize_batch(frames: Sequence[FrameInput], config: QuantizerConfig) -> QuantizedBatch:
+    """Superpixels, local and global quantization of one batch of frames (all feature sets)."""
+    if not frames:
+        raise ValueError("quantize_batch needs at least one frame")
+    set_names = list(frames[0].features)
+    if not set_names:
+        raise ValueError(f"frame {frames[0].name!r} has no feature maps")
+    size = None
+    for f in frames:
+        if list(f.features) != set_names:
+            raise ValueError(f"frame {f.name!r} has feature sets {list(f.features)}, expected {set_names}")
+        for name, feat in f.features.items():
+            if feat.ndim != 4:
+                raise ValueError(f"frame {f.name!r}, set {name!r}: features must be [M, H, W, D], got {tuple(feat.shape)}")
+            if size is None:
+                size = tuple(feat.shape[1:3])
+            elif tuple(feat.shape[1:3]) != size:
+                raise ValueError(
+                    f"frame {f.name!r}, set {name!r}: feature maps are {tuple(feat.shape[1:3])}, expected {size} "
+                    "(all frames and feature sets must share one resolution)"
+                )
+    device = torch.device(config.device)
+    timings = {"superpixels": 0.0, "local": 0.0, "global": 0.0}
+
+    t = time.perf_counter()
+    partitions = [frame_partition(f.image, size, config) for f in frames]
+    timings["superpixels"] = time.perf_counter() - t
+    seg_counts = [s for _, s in partitions]
+    s_max = max(seg_counts)
+    labels = np.stack([lab for lab, _ in partitions])
+    counts = np.zeros((len(frames), s_max), dtype=np.int32)
+    for i, (lab, s) in enumerate(partitions):
+        counts[i, :s] = np.bincount(lab.reshape(-1), minlength=s)
+
+    codebooks: dict[str, ndarray] = {}
+    tables: dict[str, ndarray] = {}
+    for name in set_names:
+        t = time.perf_counter()
+        local = []
+        for f, (lab, s) in zip(frames, partitions):
+            feats = f.features[name].to(device)
+            local.append(local_quantize(feats, torch.from_numpy(lab).to(device), s))  # [M, S_i, D]
+        pooled = torch.cat(local, dim=1)  # [M, n, D]
+        _sync(device)
+        timings["local"] += time.perf_counter() - t
+
+        t = time.perf_counter()
+        k = num_clusters(pooled.shape[1], config.alpha)
+        result = spherical_kmeans(pooled, k, config.kmeans)
+        assignments = result.assignments.cpu().numpy()  # [M, n]
+        _sync(device)
+        timings["global"] += time.perf_counter() - t
+
+        m = pooled.shape[0]
+        batch_tables = np.zeros((len(frames), m, s_max), dtype=smallest_uint_dtype(k - 1))
+        start = 0
+        for i, s in enumerate(seg_counts):
+            batch_tables[i, :, :s] = assignments[:, start : start + s]
+            start += s
+        codebooks[name] = result.codebook.cpu().numpy().astype(np.float16)
+        tables[name] = batch_tables
+
+    poses = [f.camera_to_world for f in frames]
+    return QuantizedBatch(
+        frame_names=[f.name for f in frames],
+        labels=labels.astype(label_dtype(s_max)),
+        counts=counts,
+        codebooks=codebooks,
+        tables=tables,
+        camera_to_worlds=None if any(p is None for p in poses) else np.stack(poses).astype(np.float32),
+        timings=timings,
+    )
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+@dataclass
+class FeatureSetInfo:
+    """What the file records about a feature set besides its codes."""
+
+    scales: list[float]
+    """Scale value of each map of the set."""
+    encoder: dict[str, Any] | None = None
+    """Encoder spec (see vqff_ns.encoders) that lets query embed text; None if the features are foreign."""
+
+
+def assemble(
+    batches: Sequence[QuantizedBatch],
+    sets: dict[str, FeatureSetInfo],
+    metadata: dict[str, Any] | None = None,
+) -> VQFeatureField:
+    """Joins per-batch results into one VQ-FF: per scale, the batches' codebooks are concatenated."""
+    if not batches:
+        raise ValueError("no batches to assemble")
+    size = batches[0].labels.shape[1:]
+    for b in batches:
+        if b.labels.shape[1:] != size:
+            raise ValueError(f"batch starting at {b.frame_names[0]!r} has maps of {b.labels.shape[1:]}, not {size}")
+    s_max = max(b.counts.shape[1] for b in batches)
+    n = sum(len(b.frame_names) for b in batches)
+    labels = np.concatenate([b.labels for b in batches]).astype(label_dtype(s_max))
+    counts = np.zeros((n, s_max), dtype=np.int32)
+    row = 0
+    for b in batches:
+        counts[row : row + len(b.frame_names), : b.counts.shape[1]] = b.counts
+        row += len(b.frame_names)
+
+    feature_sets = {}
+    for name, info in sets.items():
+        m = batches[0].codebooks[name].shape[0]
+        for b in batches:
+            if b.codebooks[name].shape[0] != m:
+                raise ValueError(f"set {name!r}: batches disagree on the number of scales")
+        block_sizes = [b.codebooks[name].shape[1] for b in batches]  # same K for every scale of a batch
+        block_offsets = np.concatenate([[0], np.cumsum(block_sizes)])
+        per_scale = int(block_offsets[-1])
+        # Scale-major: [scale 0: batch 0 codes, batch 1 codes, ...], [scale 1: ...], ...
+        codebook = np.concatenate([np.concatenate([b.codebooks[name][si] for b in batches]) for si in range(m)])
+        tables = np.zeros((n, m, s_max), dtype=smallest_uint_dtype(max(0, per_scale - 1)))
+        row = 0
+        for b, offset in zip(batches, block_offsets[:-1]):
+            t = b.tables[name]
+            tables[row : row + t.shape[0], :, : t.shape[2]] = t.astype(np.int64) + int(offset)
+            row += t.shape[0]
+        if len(info.scales) != m:
+            raise ValueError(f"set {name!r}: {len(info.scales)} scale values for {m} quantized scales")
+        feature_sets[name] = FeatureSet(
+            name=name,
+            codebook=codebook.astype(np.float16),
+            scale_offsets=np.arange(m + 1, dtype=np.int64) * per_scale,
+            tables=tables,
+            scales=list(info.scales),
+            encoder=info.encoder,
+        )
+    poses = [b.camera_to_worlds for b in batches]
+    frame_names = [name for b in batches for name in b.frame_names]
+    return VQFeatureField(
+        labels=labels,
+        superpixel_counts=counts,
+        feature_sets=feature_sets,
+        frame_names=frame_names,
+        camera_to_worlds=None if any(p is None for p in poses) else np.concatenate(poses),
+        batches=[int(v) for v in np.concatenate([[0], np.cumsum([len(b.frame_names) for b in batches])])],
+        metadata=dict(metadata or {}),
+    )
+
+
+class VQFFWriter:
+    """Streams batches to shard files next to the output and assembles the final file atomically.
+
+    Shards live in ``<output>.parts/``. A manifest pins the job (frame names, batch size, quantization config); a
+    resumed run with a different job is refused rather than mixing results.
+
+    Args:
+        output: final .vqff path.
+        job: JSON-able description of the job; must be identical when resuming.
+        resume: keep and reuse finished shards of an interrupted run (otherwise they are discarded).
+    """
+
+    def __init__(self, output: Path, job: dict[str, Any], resume: bool = False) -> None:
+        self.output = Path(output)
+        self.parts = self.output.with_name(self.output.name + ".parts")
+        self.job_hash = hashlib.sha256(json.dumps(job, sort_keys=True, default=str).encode()).hexdigest()
+        manifest = self.parts / "manifest.json"
+        if self.parts.exists() and resume:
+            if not manifest.is_file():
+                raise ValueError(f"{self.parts} has no manifest; delete it to start over")
+            previous = json.loads(manifest.read_text())
+            if previous.get("job_hash") != self.job_hash:
+                raise ValueError(
+                    f"cannot resume: {self.parts} belongs to a different job (other frames, features or quantization "
+                    "settings); run without --resume to start over"
+                )
+        else:
+            if self.parts.exists():
+                shutil.rmtree(self.parts)
+            self.parts.mkdir(parents=True)
+            write_atomic(manifest, json.dumps({"job_hash": self.job_hash, "job": job}, default=str).encode())
+
+    def shard_path(self, index: int) -> Path:
+        return self.parts / f"batch_{index:05d}.safetensors"
+
+    def completed(self) -> set[int]:
+        """Indices of batches whose shard is complete on disk."""
+        return {int(p.stem.split("_")[1]) for p in self.parts.glob("batch_*.safetensors")}
+
+    def write_batch(self, index: int, batch: QuantizedBatch) -> None:
+        from safetensors.numpy import save
+
+        meta = {"frame_names": batch.frame_names, "sets": list(batch.codebooks), "timings": batch.timings}
+        write_atomic(self.shard_path(index), save(batch.to_tensors(), metadata={"meta": json.dumps(meta)}))
+
+    def read_batch(self, index: int) -> QuantizedBatch:
+        from safetensors.numpy import load
+
+        raw = self.shard_path(index).read_bytes()
+        header_len = int.from_bytes(raw[:8], "little")
+        meta = json.loads(json.loads(raw[8 : 8 + header_len])["__metadata__"]["meta"])
+        return QuantizedBatch.from_tensors(load(raw), meta)
+
+    def finalize(
+        self, num_batches: int, sets: dict[str, FeatureSetInfo], metadata: dict[str, Any] | None = None
+    ) -> VQFeatureField:
+        missing = sorted(set(range(num_batches)) - self.completed())
+        if missing:
+            raise RuntimeError(f"cannot finalize: batches {missing} are not finished")
+        vqff = assemble([self.read_batch(i) for i in range(num_batches)], sets, metadata)
+        vqff.save(self.output)
+        shutil.rmtree(self.parts, ignore_errors=True)
+        return vqff
+
+
+FrameSource = Callable[[int], FrameInput]
+"""Returns frame i (rendering or loading its features); called only for frames of unfinished batches."""
+
+
+def quantize_frames(
+    source: FrameSource,
+    num_frames: int,
+    sets: dict[str, FeatureSetInfo],
+    config: QuantizerConfig,
+    output: Path,
+    metadata: dict[str, Any] | None = None,
+    job: dict[str, Any] | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    on_batch: Callable[[int, QuantizedBatch], None] | None = None,
+) -> VQFeatureField:
+    """Quantizes ``num_frames`` frames from ``source`` batch by batch into ``output`` (resumable).
+
+    Peak memory holds one batch of feature maps. ``job`` identifies the run for resuming (defaults to the config,
+    frame count and feature sets). ``on_batch`` is called after each batch is written (e.g. for timing reports).
+    """
+    if num_frames < 1:
+        raise ValueError("no frames to quantize")
+    job = job or {}
+    job = {**job, "num_frames": num_frames, "quantizer": config.to_dict(), "sets": {k: asdict(v) for k, v in sets.items()}}
+    writer = VQFFWriter(output, job, resume=resume)
+    b = config.batch_size
+    num_batches = -(-num_frames // b)
+    done = writer.completed() if resume else set()
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    columns = (TextColumn("[bold]quantize"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn())
+    with Progress(*columns, disable=not progress, transient=False) as bar:
+        task = bar.add_task("frames", total=num_frames, completed=sum(min(b, num_frames - i * b) for i in done))
+        for index in range(num_batches):
+            if index in done:
+                continue
+            t = time.perf_counter()
+            frames = [source(i) for i in range(index * b, min(num_frames, (index + 1) * b))]
+            source_time = time.perf_counter() - t
+            batch = quantize_batch(frames, config)
+            batch.timings = {"source": source_time, **batch.timings}
+            t = time.perf_counter()
+            writer.write_batch(index, batch)
+            batch.timings["write"] = time.perf_counter() - t
+            del frames
+            if on_batch is not None:
+                on_batch(index, batch)
+            bar.advance(task, len(batch.frame_names))
+    meta = {**(metadata or {}), "quantization": config.to_dict()}
+    return writer.finalize(num_batches, sets, meta)

@@ -1,0 +1,128 @@
+"""Superpixels on an RGB frame: the partition that local quantization pools features over.
+
+The paper computes ``S = FastSLIC(x, N_superpixels, lambda)`` once per frame; every feature scale of that frame
+shares it. scikit-image's SLIC is the default backend (always installed); fast-slic is an optional faster one.
+Labels are returned contiguous in ``[0, S)`` so they index tables directly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from jaxtyping import Int, UInt8
+from numpy import ndarray
+
+SuperpixelBackend = Literal["auto", "skimage", "fast-slic"]
+
+
+@dataclass
+class SuperpixelConfig:
+    """How each RGB frame is partitioned for local quantization."""
+
+    n_superpixels: int = 1024
+    """Target number of superpixels per frame (SLIC's n_segments; the result is close to, not exactly, this)."""
+    compactness: float = 5.0
+    """SLIC compactness (lambda in the paper): higher gives squarer superpixels, lower follows colour edges."""
+    backend: SuperpixelBackend = "auto"
+    """'skimage' (always available), 'fast-slic' (optional, faster) or 'auto' (fast-slic when installed)."""
+
+    def __post_init__(self) -> None:
+        if self.n_superpixels < 1:
+            raise ValueError(f"n_superpixels must be >= 1, got {self.n_superpixels}")
+        if self.compactness <= 0:
+            raise ValueError(f"compactness must be > 0, got {self.compactness}")
+
+
+def _fast_slic_available() -> bool:
+    try:
+        import fast_slic  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def relabel_contiguous(labels: Int[ndarray, "H W"]) -> tuple[Int[ndarray, "H W"], int]:
+    """Maps arbitrary integer labels onto ``0..S-1`` (ordered by first label value); returns (labels, S)."""
+    unique, inverse = np.unique(labels, return_inverse=True)
+    return inverse.reshape(labels.shape).astype(np.int32), int(unique.shape[0])
+
+
+def compute_superpixels(
+    image: UInt8[ndarray, "H W 3"], config: SuperpixelConfig, size: tuple[int, int] | None = None
+) -> tuple[Int[ndarray, "h w"], int]:
+    """Superpixel labels of one RGB frame.
+
+    Args:
+        image: uint8 RGB image [H, W, 3] (a float image in [0, 1] is accepted too).
+        config: superpixel parameters.
+        size: optional (h, w) to resize the image to first, e.g. the feature-map resolution.
+
+    Returns:
+        (labels int32 [h, w] with values in [0, S), S).
+    """
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] not in (3, 4):
+        raise ValueError(f"superpixels need an RGB image of shape [H, W, 3], got {tuple(image.shape)}")
+    image = image[..., :3]
+    if image.dtype != np.uint8:
+        image = (np.clip(image.astype(np.float32), 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    if size is not None and tuple(image.shape[:2]) != tuple(size):
+        image = resize_image(image, size)
+
+    backend = config.backend
+    if backend == "auto":
+        backend = "fast-slic" if _fast_slic_available() else "skimage"
+    if backend == "fast-slic":
+        try:
+            from fast_slic import Slic
+        except ImportError as e:
+            raise ImportError(
+                "superpixel backend 'fast-slic' is not installed: run `pip install cython && "
+                "pip install --no-build-isolation fast-slic`, or use backend 'skimage'"
+            ) from e
+        slic = Slic(num_components=config.n_superpixels, compactness=config.compactness)
+        labels = slic.iterate(np.ascontiguousarray(image)).astype(np.int64)
+    elif backend == "skimage":
+        from skimage.segmentation import slic
+
+        labels = slic(
+            image,
+            n_segments=config.n_superpixels,
+            compactness=config.compactness,
+            start_label=0,
+            channel_axis=-1,
+            convert2lab=True,
+        )
+    else:
+        raise ValueError(f"unknown superpixel backend {backend!r}; use 'auto', 'skimage' or 'fast-slic'")
+    return relabel_contiguous(labels)
+
+
+def resize_image(image: UInt8[ndarray, "H W 3"], size: tuple[int, int]) -> UInt8[ndarray, "h w 3"]:
+    """Area-averaged (anti-aliased) resize of a uint8 RGB image to (h, w)."""
+    from skimage.transform import resize
+
+    out = resize(image, size, order=1, anti_aliasing=True, preserve_range=True)
+    return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+
+
+def patch_labels(height: int, width: int, patch_size: int) -> tuple[Int[ndarray, "H W"], int]:
+    """The paper's baseline partition: a regular grid of ``patch_size`` x ``patch_size`` patches.
+
+    Returns (labels int32 [H, W], number of patches). Edge patches are smaller when the size does not divide.
+    """
+    if patch_size < 1:
+        raise ValueError(f"patch_size must be >= 1, got {patch_size}")
+    cols = -(-width // patch_size)
+    rows = -(-height // patch_size)
+    ys = np.arange(height) // patch_size
+    xs = np.arange(width) // patch_size
+    labels = (ys[:, None] * cols + xs[None, :]).astype(np.int32)
+    return labels, rows * cols
+
+
+def patch_size_for_segments(height: int, width: int, n_segments: int) -> int:
+    """Patch size whose grid has about ``n_segments`` patches (for comparisons at equal codebook size)."""
+    return max(1, int(round(np.sqrt(height * width / max(1, n_segments)))))

@@ -1,0 +1,50 @@
+"""LERF's relevancy score, as pure functions on embeddings (torch, any device).
+
+For a rendered (or decoded) embedding phi and a positive query q against canonical negatives c_i:
+``relevancy = min_i exp(phi.q) / (exp(phi.c_i) + exp(phi.q))`` with a temperature of 10 on cosine similarities,
+i.e. ``min_i sigmoid(10 (cos(phi, q) - cos(phi, c_i)))``. Computed once per codebook row, never per pixel.
+"""
+
+from __future__ import annotations
+
+import torch
+from jaxtyping import Float
+from torch import Tensor
+
+from vqff_ns.quantize.local import normalize
+
+CANONICAL_NEGATIVES: tuple[str, ...] = ("object", "things", "stuff", "texture")
+"""LERF's canonical negative phrases."""
+
+RELEVANCY_TEMPERATURE = 10.0
+"""LERF's softmax temperature on cosine similarities."""
+
+
+def relevancy(
+    embeddings: Float[Tensor, "K D"],
+    positive: Float[Tensor, " D"],
+    negatives: Float[Tensor, "Q D"],
+    temperature: float = RELEVANCY_TEMPERATURE,
+) -> Float[Tensor, " K"]:
+    """Relevancy of each embedding to ``positive`` against the worst-case negative, in (0, 1).
+
+    Inputs are normalized here. 0.5 means "as close to the query as to some negative".
+    """
+    if embeddings.ndim != 2:
+        raise ValueError(f"embeddings must be [K, D], got {tuple(embeddings.shape)}")
+    if positive.ndim == 2 and positive.shape[0] == 1:
+        positive = positive[0]
+    if positive.ndim != 1 or positive.shape[0] != embeddings.shape[1]:
+        raise ValueError(
+            f"positive must be one embedding of dim {embeddings.shape[1]} (the features' dim), got {tuple(positive.shape)}"
+        )
+    if negatives.ndim == 1:
+        negatives = negatives[None]
+    if negatives.ndim != 2 or negatives.shape[0] == 0 or negatives.shape[1] != embeddings.shape[1]:
+        raise ValueError(
+            f"negatives must be [Q >= 1, D={embeddings.shape[1]}], got {tuple(negatives.shape)}"
+        )
+    e = normalize(embeddings.float())
+    pos = e @ normalize(positive.float().to(e.device))
+    neg = e @ normalize(negatives.float().to(e.device)).T
+    return torch.sigmoid(temperature * (pos[:, None] - neg)).amin(dim=1)

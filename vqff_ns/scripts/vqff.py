@@ -1,0 +1,319 @@
+"""``ns-vqff``: build, inspect and query Vector-Quantized Feature Fields.
+
+One dataclass per subcommand, each with a thin ``main()`` over library functions.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Optional, Union
+
+import tyro
+from rich.console import Console
+from rich.table import Table
+
+CONSOLE = Console(width=120)
+
+
+@dataclass
+class EncoderArgs:
+    """The open_clip model whose embedding space the features live in (lets `query --prompt` embed text)."""
+
+    clip_model: Optional[str] = None
+    """open_clip model name, e.g. ViT-B-16; None when the features come from no CLIP model."""
+    clip_pretrained: Optional[str] = None
+    """open_clip pretrained tag (e.g. laion2b_s34b_b88k) or path to a local checkpoint; None = random init."""
+    clip_model_config: Optional[Path] = None
+    """JSON model config to register for a custom architecture."""
+
+    def spec(self, device: str = "cpu") -> Optional[dict]:
+        if self.clip_model is None:
+            return None
+        from vqff_ns.encoders.openclip import OpenCLIPEncoderConfig
+
+        encoder = OpenCLIPEncoderConfig(
+            model_name=self.clip_model, pretrained=self.clip_pretrained, model_config=self.clip_model_config
+        ).setup(device=device)
+        return encoder.spec()
+
+
+@dataclass
+class QuantizeArgs:
+    """Local and global quantization parameters (defaults are the paper's)."""
+
+    n_superpixels: int = 1024
+    """Superpixels per frame."""
+    compactness: float = 5.0
+    """SLIC compactness."""
+    alpha: float = 0.05
+    """Global codebook size as a fraction of the pooled local codebooks."""
+    batch_size: int = 16
+    """Frames per global quantization batch."""
+    local_quantizer: str = "superpixel"
+    """'superpixel' or 'patch' (baseline)."""
+    superpixel_backend: str = "auto"
+    """'auto', 'skimage' or 'fast-slic'."""
+    kmeans_iters: int = 30
+    """Maximum k-means iterations."""
+    kmeans_backend: str = "torch"
+    """'torch' or 'faiss'."""
+    seed: int = 0
+    """k-means seed."""
+    device: str = "cpu"
+    """Device for quantization ('cpu' or 'cuda')."""
+
+    def config(self):
+        from vqff_ns.quantize.kmeans import KMeansConfig
+        from vqff_ns.quantize.quantizer import QuantizerConfig
+        from vqff_ns.quantize.superpixels import SuperpixelConfig
+
+        return QuantizerConfig(
+            superpixels=SuperpixelConfig(self.n_superpixels, self.compactness, self.superpixel_backend),  # type: ignore[arg-type]
+            local_quantizer=self.local_quantizer,  # type: ignore[arg-type]
+            alpha=self.alpha,
+            batch_size=self.batch_size,
+            kmeans=KMeansConfig(max_iters=self.kmeans_iters, seed=self.seed, backend=self.kmeans_backend),  # type: ignore[arg-type]
+            device=self.device,
+        )
+
+
+@dataclass
+class Quantize:
+    """Quantize your own per-image feature maps (features-dir/<image stem>.npy, [M, H, W, D] or [H, W, D])."""
+
+    images_dir: Path
+    """Folder of the RGB frames (superpixels are computed on them)."""
+    features_dir: Path
+    """Folder of <image stem>.npy feature maps."""
+    output: Path
+    """Output .vqff file."""
+    scales: Optional[list[float]] = None
+    """Scale value of each of the M maps (default 0..M-1)."""
+    set_name: str = "features"
+    """Name of the feature set in the file."""
+    quantization: QuantizeArgs = field(default_factory=QuantizeArgs)
+    encoder: EncoderArgs = field(default_factory=EncoderArgs)
+    resume: bool = False
+    """Continue an interrupted run from its last finished batch."""
+
+    def main(self) -> None:
+        from vqff_ns.data.precomputed import PrecomputedFeatures
+        from vqff_ns.quantize.quantizer import FeatureSetInfo, quantize_frames
+
+        source = PrecomputedFeatures(self.images_dir, self.features_dir, set_name=self.set_name)
+        scales = self.scales if self.scales is not None else [float(i) for i in range(source.num_scales)]
+        if len(scales) != source.num_scales:
+            raise ValueError(f"--scales has {len(scales)} values but the feature maps have {source.num_scales} scales")
+        spec = self.encoder.spec()
+        if spec is not None and spec.get("dim") not in (None, source.dim):
+            raise ValueError(f"encoder {self.encoder.clip_model} gives {spec['dim']}-d embeddings; features are {source.dim}-d")
+        t = time.perf_counter()
+        vqff = quantize_frames(
+            source.frame,
+            len(source),
+            {self.set_name: FeatureSetInfo(scales=scales, encoder=spec)},
+            self.quantization.config(),
+            self.output,
+            metadata={"images_dir": str(Path(self.images_dir).resolve()), "image_files": [p.name for p in source.images]},
+            job={"images": [p.name for p in source.images], "features_dir": str(Path(self.features_dir).resolve())},
+            resume=self.resume,
+        )
+        CONSOLE.print(f"[green]wrote[/green] {self.output} ({vqff.num_frames} frames, {time.perf_counter() - t:.1f} s)")
+        print_info(vqff, self.output)
+
+
+@dataclass
+class Query:
+    """Score a VQ-FF against a text prompt or an embedding: per-frame masks, overlays and a summary."""
+
+    vqff: Path
+    """The .vqff file."""
+    output_dir: Path
+    """Where masks (<frame name>.png), overlays/ and summary.json go."""
+    prompt: Optional[str] = None
+    """Text query (needs the file's encoder); give this or --embedding."""
+    embedding: Optional[Path] = None
+    """A .npy query embedding [D] instead of a prompt."""
+    negatives: Optional[Path] = None
+    """A .npy [Q, D] of negative embeddings (default: LERF's canonical phrases through the file's encoder)."""
+    threshold: float = 0.5
+    """Mask = relevancy > threshold."""
+    feature_set: Optional[str] = None
+    """Feature set to query (default: the first)."""
+    overlays: bool = True
+    """Also write relevancy heat-map overlays."""
+    images_dir: Optional[Path] = None
+    """RGB frames for overlays (default: the folder recorded in the file, if any)."""
+    device: str = "cpu"
+    """Device for scoring."""
+
+    def main(self) -> None:
+        from vqff_ns.query.io import load_query_embeddings, write_query_outputs
+        from vqff_ns.query.masks import QueryEngine
+        from vqff_ns.vqff import VQFeatureField
+
+        t0 = time.perf_counter()
+        vqff = VQFeatureField.load(self.vqff)
+        t1 = time.perf_counter()
+        engine = QueryEngine(vqff, feature_set=self.feature_set, device=self.device)
+        positive, negatives = load_query_embeddings(engine, self.prompt, self.embedding, self.negatives)
+        t2 = time.perf_counter()
+        result = engine.query(positive, negatives, threshold=self.threshold)
+        result.timings = {"load_file": t1 - t0, "embed_text": t2 - t1, **result.timings}
+        write_query_outputs(result, vqff, self.output_dir, overlays=self.overlays, images_dir=self.images_dir)
+        n_hit = int((result.mask_area > 0).sum())
+        CONSOLE.print(
+            f"[green]query[/green] {self.prompt or self.embedding}: {n_hit}/{vqff.num_frames} frames with a mask; "
+            f"scores for all frames in {1e3 * (result.timings['score_codebook'] + result.timings['gather_tables']):.1f} ms; "
+            f"outputs in {self.output_dir}"
+        )
+
+
+@dataclass
+class Info:
+    """Describe a VQ-FF: frames, scales, codebook sizes, bytes in total and per frame, index bits."""
+
+    path: Path
+    """The .vqff file."""
+    json: bool = False
+    """Print JSON instead of a table."""
+
+    def main(self) -> None:
+        from vqff_ns.vqff import VQFeatureField
+
+        vqff = VQFeatureField.load(self.path)
+        if self.json:
+            print(json.dumps(info_dict(vqff), indent=2))
+        else:
+            print_info(vqff, self.path)
+
+
+@dataclass
+class Synth:
+    """Write the built-in synthetic scene with ground truth (nerfstudio dataset, instance masks, features)."""
+
+    output_dir: Path
+    """Dataset folder to create."""
+    num_frames: int = 12
+    """Frames on the camera path."""
+    height: int = 96
+    """Image height."""
+    width: int = 128
+    """Image width."""
+    num_scales: int = 4
+    """Feature scales."""
+    feature_dim: int = 64
+    """Feature dimension (random embeddings)."""
+    seed: int = 0
+    """Scene seed."""
+    write_features: bool = True
+    """Write ground-truth features/<frame>.npy."""
+
+    def main(self) -> None:
+        from vqff_ns.synthetic import SyntheticScene, SyntheticSceneConfig
+
+        config = SyntheticSceneConfig(
+            num_frames=self.num_frames,
+            image_height=self.height,
+            image_width=self.width,
+            num_scales=self.num_scales,
+            feature_dim=self.feature_dim,
+            seed=self.seed,
+        )
+        scene = SyntheticScene(config)
+        scene.write(self.output_dir, write_features=self.write_features)
+        CONSOLE.print(f"[green]wrote[/green] synthetic scene ({scene.num_frames} frames, objects {scene.object_names}) to {self.output_dir}")
+
+
+@dataclass
+class Demo:
+    """Synthetic scene -> quantize its ground-truth features -> query an object by name -> masks and overlays."""
+
+    output_dir: Path = Path("demo")
+    """Where the scene, the .vqff file and the query outputs go."""
+    prompt: Optional[str] = None
+    """Object to find (default: the scene's first object)."""
+    num_frames: int = 24
+    """Frames of the synthetic scene."""
+    n_superpixels: int = 256
+    """Superpixels per frame."""
+    device: str = "cpu"
+    """Device for quantization and query."""
+
+    def main(self) -> None:
+        from vqff_ns.synthetic.demo import run_demo
+
+        report = run_demo(self.output_dir, prompt=self.prompt, num_frames=self.num_frames, n_superpixels=self.n_superpixels, device=self.device)
+        table = Table(title=f"demo: '{report['prompt']}' on the synthetic scene")
+        for key in ("frames", "mean_iou_vqff", "mean_iou_uncompressed", "mean_cosine_decoded", "bytes_per_frame", "query_ms"):
+            table.add_row(key, f"{report[key]:.4g}" if isinstance(report[key], float) else str(report[key]))
+        CONSOLE.print(table)
+        CONSOLE.print(f"masks and overlays in {report['query_dir']}")
+
+
+def info_dict(vqff) -> dict:
+    report = vqff.memory_report()
+    report["frame_names"] = vqff.frame_names[:5] + (["..."] if vqff.num_frames > 5 else [])
+    report["batches"] = len(vqff.batches) - 1 if vqff.batches else None
+    for name, fs in vqff.feature_sets.items():
+        report["feature_sets"][name]["scales"] = fs.scales
+        report["feature_sets"][name]["encoder"] = fs.encoder
+        report["feature_sets"][name]["codebook_size_per_scale"] = fs.scale_codebook_sizes()
+    return report
+
+
+def print_info(vqff, path: Path) -> None:
+    report = vqff.memory_report()
+    h, w = vqff.image_size
+    table = Table(title=f"{path}: {vqff.num_frames} frames of {h}x{w}, {report['total_bytes'] / 2**20:.2f} MiB")
+    for col in ("set", "scales", "dim", "codes", "MB/frame", "vs float32 maps", "vs int32 index maps", "index bits"):
+        table.add_column(col)
+    shared = (report["label_bytes"] + report["count_bytes"]) / vqff.num_frames
+    for name, s in report["feature_sets"].items():
+        own = (s["codebook_bytes"] + s["table_bytes"]) / vqff.num_frames
+        table.add_row(
+            name,
+            str(s["num_scales"]),
+            str(s["dim"]),
+            str(s["codebook_size"]),
+            f"{(own + shared) / 1e6:.3f}",
+            f"{s['uncompressed_float32_bytes'] / vqff.num_frames / (own + shared):.0f}x smaller",
+            f"{s['dense_int32_index_maps_plus_float32_codebook_bytes'] / vqff.num_frames / (own + shared):.1f}x smaller",
+            f"{s['index_bits']:.2f}",
+        )
+    CONSOLE.print(table)
+
+
+Commands = Union[
+    Annotated[Quantize, tyro.conf.subcommand("quantize")],
+    Annotated[Query, tyro.conf.subcommand("query")],
+    Annotated[Info, tyro.conf.subcommand("info")],
+    Annotated[Synth, tyro.conf.subcommand("synth")],
+    Annotated[Demo, tyro.conf.subcommand("demo")],
+]
+
+
+def run(command) -> int:
+    """Runs a parsed subcommand; user mistakes become a one-line error and exit code 2, not a traceback."""
+    from vqff_ns.vqff import VQFFFormatError
+
+    try:
+        command.main()
+    except (ValueError, FileNotFoundError, KeyError, IndexError, ImportError, VQFFFormatError) as e:
+        message = e.args[0] if isinstance(e, KeyError) and e.args else e
+        CONSOLE.print(f"[bold red]error:[/bold red] {message}")
+        return 2
+    return 0
+
+
+def entrypoint() -> None:
+    tyro.extras.set_accent_color("bright_yellow")
+    sys.exit(run(tyro.cli(Commands)))
+
+
+if __name__ == "__main__":
+    entrypoint()

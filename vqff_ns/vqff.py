@@ -1,0 +1,399 @@
+"""The Vector-Quantized Feature Field: a scene's multi-scale feature maps as codebooks plus index tables.
+
+Storage is factorized (beyond the paper's dense index maps): superpixels are shared by every scale of a frame, so
+a frame stores one superpixel label map, and each (frame, scale) a small table superpixel -> code. Scores and
+mask areas of a query then need only the tables and the per-superpixel pixel counts; pixels are touched only when
+a mask or a decoded map is asked for.
+
+File layout (``.vqff``, a safetensors file; no pickle anywhere):
+
+==============================  =====================  =========================================================
+tensor                          shape                  meaning
+==============================  =====================  =========================================================
+``labels``                      [N, H, W] uint16/i32   superpixel of each pixel of each frame
+``superpixel_counts``           [N, S] int32           pixels per superpixel (0 = padding past a frame's count)
+``camera_to_worlds``            [N, 4, 4] float32      optional, nerfstudio convention
+``sets/<name>/codebook``        [K, D] float16         codes of all scales, scale-major
+``sets/<name>/scale_offsets``   [M + 1] int64          codes of scale m are rows offsets[m]:offsets[m + 1]
+``sets/<name>/tables``          [N, M, S] uint16/u32   code (within its scale's block) of each superpixel
+==============================  =====================  =========================================================
+
+The header's ``__metadata__["vqff"]`` holds JSON: format version, frame names, image size, batch boundaries,
+the quantization config, and per feature set its scales, dim and the encoder spec that made the features.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from jaxtyping import Float, Int
+from numpy import ndarray
+
+FORMAT_NAME = "vqff"
+FORMAT_VERSION = 1
+_METADATA_KEY = "vqff"
+
+
+class VQFFFormatError(ValueError):
+    """A .vqff file that is corrupt, truncated, of an unknown version, or internally inconsistent."""
+
+
+def smallest_uint_dtype(max_value: int) -> np.dtype:
+    """Smallest dtype that holds 0..max_value: uint8, uint16 or uint32 for tables, int32 for label maps."""
+    for dtype in (np.uint8, np.uint16, np.uint32):
+        if max_value <= np.iinfo(dtype).max:
+            return np.dtype(dtype)
+    raise ValueError(f"value {max_value} does not fit in uint32")
+
+
+def label_dtype(num_segments: int) -> np.dtype:
+    """uint16 while superpixel ids fit, else int32."""
+    return np.dtype(np.uint16) if num_segments - 1 <= np.iinfo(np.uint16).max else np.dtype(np.int32)
+
+
+@dataclass
+class FeatureSet:
+    """One named family of feature maps (e.g. CLIP at 30 scales, or DINO at one), quantized."""
+
+    name: str
+    """Identifier, e.g. 'clip' or 'dino'."""
+    codebook: Float[ndarray, "K D"]
+    """Codes of every scale (float16 on disk), scale-major."""
+    scale_offsets: Int[ndarray, " M1"]
+    """[M + 1]: the codes of scale m are ``codebook[scale_offsets[m]:scale_offsets[m + 1]]``."""
+    tables: Int[ndarray, "N M S"]
+    """Code of each superpixel of each frame at each scale, relative to the scale's block."""
+    scales: list[float]
+    """Scale value of each of the M scales (e.g. LERF's world-space scales, or LangSplat level ids)."""
+    encoder: dict[str, Any] | None = None
+    """Spec of the encoder whose embedding space the features live in (lets query embed text); None if unknown."""
+
+    @property
+    def num_scales(self) -> int:
+        return int(self.tables.shape[1])
+
+    @property
+    def dim(self) -> int:
+        return int(self.codebook.shape[1])
+
+    @property
+    def codebook_size(self) -> int:
+        return int(self.codebook.shape[0])
+
+    def scale_codebook_sizes(self) -> list[int]:
+        return np.diff(self.scale_offsets).astype(int).tolist()
+
+    def global_codes(self, frames: slice | Sequence[int] | int = slice(None)) -> Int[ndarray, "n M S"]:
+        """Tables turned into row indices of ``codebook`` (int64)."""
+        tables = self.tables[frames].astype(np.int64)
+        offsets = self.scale_offsets[:-1].astype(np.int64)
+        return tables + offsets.reshape((1,) * (tables.ndim - 2) + (-1, 1))
+
+
+@dataclass
+class VQFeatureField:
+    """A scene's quantized multi-scale feature maps (see the module docstring for the layout)."""
+
+    labels: Int[ndarray, "N H W"]
+    """Superpixel label maps, one per frame."""
+    superpixel_counts: Int[ndarray, "N S"]
+    """Pixels per superpixel; 0 marks padding for frames with fewer than S superpixels."""
+    feature_sets: dict[str, FeatureSet]
+    """Named feature sets; the first is the default."""
+    frame_names: list[str]
+    """Name of each frame (the image file stem); mask files are written under these names."""
+    camera_to_worlds: Float[ndarray, "N 4 4"] | None = None
+    """Camera poses (nerfstudio convention), when the source had them."""
+    batches: list[int] = field(default_factory=list)
+    """Frame offsets of the global-quantization batches, [num_batches + 1]."""
+    metadata: dict[str, Any] = field(default_factory=dict)
+    """Everything else: quantization config, image size of the source, images dir, producer."""
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    # ------------------------------------------------------------------ pinned API
+    @property
+    def num_frames(self) -> int:
+        return int(self.labels.shape[0])
+
+    @property
+    def num_scales(self) -> int:
+        return self.default_set.num_scales
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """(H, W) of the label maps, i.e. of the quantized feature maps."""
+        return int(self.labels.shape[1]), int(self.labels.shape[2])
+
+    @property
+    def default_set(self) -> FeatureSet:
+        return next(iter(self.feature_sets.values()))
+
+    def feature_set(self, name: str | None = None) -> FeatureSet:
+        """The named feature set (the default one for None)."""
+        if name is None:
+            return self.default_set
+        if name not in self.feature_sets:
+            raise KeyError(f"no feature set {name!r} in this VQ-FF; it has {list(self.feature_sets)}")
+        return self.feature_sets[name]
+
+    def frame_index(self, frame: int | str) -> int:
+        """Index of a frame given by index or name."""
+        if isinstance(frame, str):
+            try:
+                return self.frame_names.index(frame)
+            except ValueError:
+                raise KeyError(f"no frame named {frame!r}; names look like {self.frame_names[:3]}") from None
+        if not -self.num_frames <= frame < self.num_frames:
+            raise IndexError(f"frame {frame} out of range for {self.num_frames} frames")
+        return int(frame) % self.num_frames
+
+    def decode(self, frame: int | str, scale: int, feature_set: str | None = None) -> Float[ndarray, "H W D"]:
+        """The quantized feature map of one frame at one scale, float32 [H, W, D]."""
+        fs = self.feature_set(feature_set)
+        i = self.frame_index(frame)
+        if not -fs.num_scales <= scale < fs.num_scales:
+            raise IndexError(f"scale {scale} out of range for {fs.num_scales} scales")
+        scale = scale % fs.num_scales
+        codes = fs.tables[i, scale].astype(np.int64) + int(fs.scale_offsets[scale])
+        return fs.codebook[codes[self.labels[i].astype(np.int64)]].astype(np.float32)
+
+    def relevancy(
+        self,
+        positives: Float[ndarray, "*P D"],
+        negatives: Float[ndarray, "Q D"] | None = None,
+        frames: Sequence[int] | None = None,
+        feature_set: str | None = None,
+    ) -> Float[ndarray, "*P N M H W"]:
+        """LERF relevancy of every pixel of every frame at every scale, float32 [N, M, H, W].
+
+        Scored on the codebook once and gathered through the tables. A [P, D] ``positives`` gives [P, N, M, H, W].
+        ``negatives`` default to the canonical phrases embedded with the file's encoder. This materializes pixel
+        maps; for per-frame scores and mask areas without touching pixels use :func:`vqff_ns.query.masks.query`.
+        """
+        from vqff_ns.query.masks import superpixel_relevancy
+
+        fs = self.feature_set(feature_set)
+        positives = np.asarray(positives, dtype=np.float32)
+        if negatives is None:
+            from vqff_ns.query.masks import canonical_negative_embeddings
+
+            negatives = canonical_negative_embeddings(fs)
+        frame_ids = list(range(self.num_frames)) if frames is None else [self.frame_index(f) for f in frames]
+        n, (h, w) = len(frame_ids), self.image_size
+        pixels = self.labels[frame_ids].astype(np.int64).reshape(n, 1, h * w)
+        out = []
+        for positive in positives[None] if positives.ndim == 1 else positives:
+            tables = superpixel_relevancy(fs, positive, negatives, frames=frame_ids)  # [n, M, S]
+            out.append(np.take_along_axis(tables, pixels, axis=2).reshape(n, fs.num_scales, h, w))
+        return out[0] if positives.ndim == 1 else np.stack(out)
+
+    # ------------------------------------------------------------------ memory
+    def memory_report(self) -> dict[str, Any]:
+        """Bytes of each part, per frame and in total, and index bits (log2 of the codebook size, the paper's
+        'bits/dim'), plus the size of the same maps uncompressed (float32) and as dense int32 index maps."""
+        n = max(1, self.num_frames)
+        h, w = self.image_size
+        shared = self.labels.nbytes + self.superpixel_counts.nbytes
+        sets = {}
+        total = shared
+        for name, fs in self.feature_sets.items():
+            codebook_bytes = fs.codebook.size * 2  # float16 on disk
+            table_bytes = fs.tables.nbytes
+            total += codebook_bytes + table_bytes
+            sets[name] = {
+                "num_scales": fs.num_scales,
+                "dim": fs.dim,
+                "codebook_size": fs.codebook_size,
+                "codebook_bytes": codebook_bytes,
+                "table_bytes": table_bytes,
+                "index_bits": math.log2(max(2, max(fs.scale_codebook_sizes() or [2]))),
+                "uncompressed_float32_bytes": n * fs.num_scales * h * w * fs.dim * 4,
+                "dense_int32_index_maps_plus_float32_codebook_bytes": n * fs.num_scales * h * w * 4
+                + fs.codebook_size * fs.dim * 4,
+            }
+        return {
+            "num_frames": self.num_frames,
+            "image_size": [h, w],
+            "label_bytes": self.labels.nbytes,
+            "count_bytes": self.superpixel_counts.nbytes,
+            "total_bytes": total,
+            "bytes_per_frame": total / n,
+            "feature_sets": sets,
+        }
+
+    # ------------------------------------------------------------------ validation
+    def validate(self) -> None:
+        """Checks shapes and index ranges; raises :class:`VQFFFormatError` naming what is inconsistent."""
+        if self.labels.ndim != 3:
+            raise VQFFFormatError(f"labels must be [N, H, W], got {self.labels.shape}")
+        n = self.labels.shape[0]
+        if self.superpixel_counts.ndim != 2 or self.superpixel_counts.shape[0] != n:
+            raise VQFFFormatError(f"superpixel_counts must be [N={n}, S], got {self.superpixel_counts.shape}")
+        s = self.superpixel_counts.shape[1]
+        if len(self.frame_names) != n:
+            raise VQFFFormatError(f"{len(self.frame_names)} frame names for {n} frames")
+        if len(set(self.frame_names)) != n:
+            raise VQFFFormatError("frame names are not unique")
+        if self.camera_to_worlds is not None and self.camera_to_worlds.shape != (n, 4, 4):
+            raise VQFFFormatError(f"camera_to_worlds must be [N={n}, 4, 4], got {self.camera_to_worlds.shape}")
+        if n and int(self.labels.max(initial=0)) >= s:
+            raise VQFFFormatError(f"a label reaches {int(self.labels.max())} but there are only {s} superpixel slots")
+        if not self.feature_sets:
+            raise VQFFFormatError("a VQ-FF needs at least one feature set")
+        for name, fs in self.feature_sets.items():
+            if fs.codebook.ndim != 2:
+                raise VQFFFormatError(f"set {name!r}: codebook must be [K, D], got {fs.codebook.shape}")
+            if fs.tables.ndim != 3 or fs.tables.shape[0] != n or fs.tables.shape[2] != s:
+                raise VQFFFormatError(f"set {name!r}: tables must be [N={n}, M, S={s}], got {fs.tables.shape}")
+            m = fs.tables.shape[1]
+            if len(fs.scales) != m:
+                raise VQFFFormatError(f"set {name!r}: {len(fs.scales)} scale values for {m} scales")
+            offsets = np.asarray(fs.scale_offsets)
+            if offsets.shape != (m + 1,) or offsets[0] != 0 or offsets[-1] != fs.codebook.shape[0]:
+                raise VQFFFormatError(f"set {name!r}: scale_offsets {offsets.tolist()} do not span the codebook")
+            sizes = np.diff(offsets)
+            if (sizes < 0).any():
+                raise VQFFFormatError(f"set {name!r}: scale_offsets decrease")
+            if n and m:
+                table_max = fs.tables.reshape(n, m, s).max(axis=(0, 2))
+                if (table_max.astype(np.int64) >= np.maximum(sizes, 1)).any():
+                    raise VQFFFormatError(f"set {name!r}: a table points past its scale's codebook block")
+
+    # ------------------------------------------------------------------ I/O
+    def to_metadata(self) -> dict[str, Any]:
+        return {
+            "format": FORMAT_NAME,
+            "version": FORMAT_VERSION,
+            "frame_names": list(self.frame_names),
+            "image_size": list(self.image_size),
+            "batches": list(self.batches),
+            "feature_sets": [
+                {"name": fs.name, "scales": [float(v) for v in fs.scales], "dim": fs.dim, "encoder": fs.encoder}
+                for fs in self.feature_sets.values()
+            ],
+            "extra": self.metadata,
+        }
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Writes the file atomically (temp file in the same directory, then rename)."""
+        from safetensors.numpy import save
+
+        path = Path(path)
+        tensors: dict[str, ndarray] = {
+            "labels": np.ascontiguousarray(self.labels),
+            "superpixel_counts": np.ascontiguousarray(self.superpixel_counts.astype(np.int32)),
+        }
+        if self.camera_to_worlds is not None:
+            tensors["camera_to_worlds"] = np.ascontiguousarray(self.camera_to_worlds.astype(np.float32))
+        for name, fs in self.feature_sets.items():
+            tensors[f"sets/{name}/codebook"] = np.ascontiguousarray(fs.codebook.astype(np.float16))
+            tensors[f"sets/{name}/scale_offsets"] = np.ascontiguousarray(fs.scale_offsets.astype(np.int64))
+            tensors[f"sets/{name}/tables"] = np.ascontiguousarray(fs.tables)
+        data = save(tensors, metadata={_METADATA_KEY: json.dumps(self.to_metadata())})
+        write_atomic(path, data)
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> VQFeatureField:
+        """Reads and validates a .vqff file. Never unpickles."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"VQ-FF file not found: {path}")
+        header, tensors = _read_safetensors(path)
+        meta = _parse_metadata(header, path)
+        try:
+            sets = {}
+            for spec in meta["feature_sets"]:
+                name = spec["name"]
+                sets[name] = FeatureSet(
+                    name=name,
+                    codebook=tensors[f"sets/{name}/codebook"],
+                    scale_offsets=tensors[f"sets/{name}/scale_offsets"],
+                    tables=tensors[f"sets/{name}/tables"],
+                    scales=[float(v) for v in spec["scales"]],
+                    encoder=spec.get("encoder"),
+                )
+            return cls(
+                labels=tensors["labels"],
+                superpixel_counts=tensors["superpixel_counts"],
+                feature_sets=sets,
+                frame_names=list(meta["frame_names"]),
+                camera_to_worlds=tensors.get("camera_to_worlds"),
+                batches=list(meta.get("batches", [])),
+                metadata=dict(meta.get("extra", {})),
+            )
+        except KeyError as e:
+            raise VQFFFormatError(f"{path}: missing entry {e} - the file is incomplete or not a VQ-FF") from None
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Writes bytes to ``path`` through a temp file in the same directory and an atomic rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _read_safetensors(path: Path) -> tuple[dict[str, Any], dict[str, ndarray]]:
+    from safetensors.numpy import load
+
+    raw = path.read_bytes()
+    if len(raw) < 8:
+        raise VQFFFormatError(f"{path}: file is truncated ({len(raw)} bytes) or not a VQ-FF")
+    header_len = int.from_bytes(raw[:8], "little")
+    if header_len <= 0 or 8 + header_len > len(raw):
+        raise VQFFFormatError(f"{path}: header length {header_len} exceeds the file - truncated or not a VQ-FF")
+    try:
+        header = json.loads(raw[8 : 8 + header_len])
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise VQFFFormatError(f"{path}: header is not valid JSON - corrupt or not a VQ-FF") from None
+    try:
+        tensors = load(raw)
+    except Exception as e:  # safetensors raises its own SafetensorError for truncated data
+        raise VQFFFormatError(f"{path}: tensor data is corrupt or truncated ({e})") from None
+    return header, tensors
+
+
+def _parse_metadata(header: dict[str, Any], path: Path) -> dict[str, Any]:
+    meta_str = (header.get("__metadata__") or {}).get(_METADATA_KEY)
+    if meta_str is None:
+        raise VQFFFormatError(f"{path}: a safetensors file without VQ-FF metadata - not a .vqff file")
+    try:
+        meta = json.loads(meta_str)
+    except json.JSONDecodeError:
+        raise VQFFFormatError(f"{path}: VQ-FF metadata is not valid JSON") from None
+    if meta.get("format") != FORMAT_NAME:
+        raise VQFFFormatError(f"{path}: format {meta.get('format')!r} is not {FORMAT_NAME!r}")
+    version = meta.get("version")
+    if version != FORMAT_VERSION:
+        raise VQFFFormatError(
+            f"{path}: VQ-FF format version {version} is not supported by this vqff_ns (reads version "
+            f"{FORMAT_VERSION}); upgrade vqff_ns or re-export the scene"
+        )
+    return meta
+
+
+def as_tensor(array: ndarray, device: torch.device | str = "cpu", dtype: torch.dtype | None = None) -> torch.Tensor:
+    """numpy -> torch for the file's dtypes (uint16/uint32 tables widen to int64, torch indexes with those)."""
+    if array.dtype in (np.uint16, np.uint32):
+        array = array.astype(np.int64)
+    tensor = torch.from_numpy(np.ascontiguousarray(array)).to(device)
+    return tensor if dtype is None else tensor.to(dtype)
