@@ -32,3 +32,28 @@ def blocky_frame():
     f1 = 0.5 * emb[regions] + 0.5 * emb[0] + 0.02 * rng.normal(size=(h, w, d)).astype(np.float32)
     features = np.stack([f0, f1]).astype(np.float32)
     return image, regions, emb, features
+
+
+@pytest.fixture
+def small_vqff(blocky_frame, tmp_path):
+    """A 6-frame VQ-FF (batches of 4) of the blocky frame with per-frame noise; returns (vqff, path, frames)."""
+    from vqff_ns.quantize.quantizer import FeatureSetInfo, FrameInput, QuantizerConfig, quantize_frames
+    from vqff_ns.quantize.superpixels import SuperpixelConfig
+
+    image, _, _, features = blocky_frame
+    rng = np.random.default_rng(5)
+    frames = [
+        FrameInput(
+            f"frame_{i:03d}",
+            image,
+            {"clip": torch.from_numpy(features + 0.02 * rng.normal(size=features.shape).astype(np.float32))},
+            camera_to_world=np.eye(4) * (i + 1),
+        )
+        for i in range(6)
+    ]
+    config = QuantizerConfig(superpixels=SuperpixelConfig(32, backend="skimage"), batch_size=4, alpha=0.2)
+    path = tmp_path / "small.vqff"
+    vqff = quantize_frames(
+        lambda i: frames[i], 6, {"clip": FeatureSetInfo(scales=[0.0, 0.5])}, config, path, progress=False
+    )
+    return vqff, path, frames

@@ -41,22 +41,17 @@ class DINOEncoderConfig(FeatureEncoderConfig):
     model_name: str = "vit_small_patch8_224_dino"
     """timm ViT architecture (LERF: DINO ViT-S/8, vit_small_patch8_224_dino)."""
     pretrained: bool = True
-    """When checkpoint is None: load timm's pretrained weights (downloaded once into the torch hub cache);
-    False gives random weights drawn with init_seed (tests)."""
+    """Without a checkpoint: load timm's pretrained weights (downloaded once) if True, else random weights (tests)."""
     checkpoint: Path | None = None
-    """Local weights file (e.g. dino_deitsmall8_pretrain.pth, a DINO training checkpoint, or .safetensors);
-    takes precedence over pretrained."""
+    """Local weights file (e.g. dino_deitsmall8_pretrain.pth or a DINO training checkpoint); overrides pretrained."""
     image_size: int | None = 500
     """Shorter image side in pixels after resizing, aspect ratio kept (LERF: 500); None keeps the input size."""
     stride: int | None = 8
-    """Stride of the patch embedding in pixels; None is the patch size. A stride below the patch size gives
-    overlapping patches and a denser feature map (LERF: 8 with ViT-S/8)."""
+    """Patch stride in pixels; below the patch size gives a denser map of overlapping patches (LERF: 8; None: patch)."""
     layer: int = -1
-    """Transformer block whose features are taken, 0-based; negative counts from the end (LERF: 11, the last block
-    of ViT-S)."""
+    """Transformer block whose features are taken, 0-based; negative counts from the end (LERF: 11, ViT-S's last)."""
     facet: Literal["key", "query", "value", "token"] = "key"
-    """Which features of that block: its attention keys, queries or values (all heads), or its output tokens
-    (LERF: key)."""
+    """Features of that block: attention keys, queries or values (all heads), or output tokens (LERF: key)."""
     init_seed: int = 0
     """Seed of the random init (pretrained=False, no checkpoint), so every process rebuilds the same weights."""
 
@@ -203,6 +198,8 @@ class DINOEncoder(FeatureEncoder):
         """
         check_images(images)
         h, w = self.feature_map_size(images.shape[2], images.shape[3])
+        if images.shape[0] == 0:
+            return torch.zeros(0, h, w, self._dim, device=self._device)
         x = images.to(device=self._device, dtype=torch.float32)
         size = self._resized_size(x.shape[2], x.shape[3])
         if tuple(x.shape[-2:]) != size:

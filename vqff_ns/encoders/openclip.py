@@ -55,11 +55,9 @@ class OpenCLIPEncoderConfig(FeatureEncoderConfig):
     model_name: str = "ViT-B-16"
     """open_clip architecture, e.g. ViT-B-16, or the name of a custom config (its JSON file name without .json)."""
     pretrained: str | None = "laion2b_s34b_b88k"
-    """Weights: an open_clip pretrained tag (e.g. laion2b_s34b_b88k, openai), a path to a local checkpoint file
-    (.pt/.pth/.bin/.safetensors), or None for random weights drawn with init_seed."""
+    """Weights: an open_clip pretrained tag (e.g. laion2b_s34b_b88k), a local checkpoint file, or None (random)."""
     model_config: Path | None = None
-    """JSON model config of a custom architecture, registered with open_clip before the model is built; its file
-    name without .json must equal model_name. Not needed for open_clip's own models or vqff_ns's bundled ones."""
+    """JSON config of a custom architecture, named <model_name>.json; not needed for open_clip's or bundled models."""
     init_seed: int = 0
     """Seed of the random init, so that every process rebuilds the same random weights (pretrained=None)."""
     precision: Literal["auto", "fp32", "fp16"] = "auto"
@@ -199,6 +197,8 @@ class OpenCLIPEncoder(FeatureEncoder):
         square first where that matters. Then they are normalized with the model's mean/std (OpenAI's by default).
         """
         check_images(images)
+        if images.shape[0] == 0:
+            return torch.zeros(0, self._dim, device=self._device)
         x = images.to(device=self._device, dtype=torch.float32)
         if tuple(x.shape[-2:]) != self._image_size:
             x = F.interpolate(x, size=self._image_size, mode="bicubic", align_corners=False, antialias=True)

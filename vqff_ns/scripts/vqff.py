@@ -239,15 +239,30 @@ class Demo:
     """Object to find (default: the scene's first object)."""
     num_frames: int = 24
     """Frames of the synthetic scene."""
-    n_superpixels: int = 256
-    """Superpixels per frame."""
+    n_superpixels: int = 1024
+    """Superpixels per frame (the paper's default; 256 is too coarse for the scene's small objects)."""
+    threshold: Optional[float] = None
+    """Mask threshold; default 0.85 with random CLIP weights (everything is similar), 0.55 with pretrained."""
+    clip_pretrained: Optional[str] = None
+    """open_clip pretrained tag or local checkpoint for a real text encoder (then --clip-model too)."""
+    clip_model: str = "vqff-tiny-clip"
+    """open_clip model name; the default is a tiny architecture that runs with random weights offline."""
     device: str = "cpu"
     """Device for quantization and query."""
 
     def main(self) -> None:
         from vqff_ns.synthetic.demo import run_demo
 
-        report = run_demo(self.output_dir, prompt=self.prompt, num_frames=self.num_frames, n_superpixels=self.n_superpixels, device=self.device)
+        report = run_demo(
+            self.output_dir,
+            prompt=self.prompt,
+            num_frames=self.num_frames,
+            n_superpixels=self.n_superpixels,
+            device=self.device,
+            clip_model=self.clip_model,
+            clip_pretrained=self.clip_pretrained,
+            threshold=self.threshold,
+        )
         table = Table(title=f"demo: '{report['prompt']}' on the synthetic scene")
         for key in ("frames", "mean_iou_vqff", "mean_iou_uncompressed", "mean_cosine_decoded", "bytes_per_frame", "query_ms"):
             table.add_row(key, f"{report[key]:.4g}" if isinstance(report[key], float) else str(report[key]))

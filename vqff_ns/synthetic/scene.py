@@ -40,8 +40,10 @@ __all__ = [
 SCENE_FORMAT_VERSION = 1
 """Version of the ``scene.json`` layout written by :meth:`SyntheticScene.write`."""
 
-_NOISE_BANK_SIZE = 8192
-"""Rows of the per-scene bank of Gaussian noise vectors that feature noise is drawn from (see ``features``)."""
+_MAX_NOISE_BANK_ROWS = 65536
+"""Most rows of the per-scene bank of Gaussian noise vectors that feature noise is drawn from (see ``features``)."""
+_PIXEL_CHUNK = 1024
+"""Pixels per step when mixing features, so that one step's [chunk, D] block stays in cache."""
 
 _EPS = 1e-6
 
@@ -339,7 +341,7 @@ class SyntheticScene:
         )
         self.feature_dim = self.embeddings.shape[1]
         self._objects = self._layout()
-        self._noise_bank = None  # torch [_NOISE_BANK_SIZE, D], built on first use
+        self._noise_bank = None  # torch [P, D], built on first use of features()
 
     # -- scene content --------------------------------------------------------------------------------------------
 
@@ -565,71 +567,88 @@ class SyntheticScene:
         focal = self.intrinsics()["fl_y"] / self.config.feature_downscale
         return self.scales * focal / float(np.median(depth))
 
-    def features(self, i: int, frame: SyntheticFrame | None = None) -> Float[np.ndarray, "M h w D"]:
+    def features(
+        self, i: int, frame: SyntheticFrame | None = None, *, out: np.ndarray | None = None
+    ) -> Float[np.ndarray, "M h w D"]:
         """Ground-truth multi-scale feature maps of frame i, float32 [M, h, w, D] with unit-norm vectors.
 
-        ``feature[m, y, x] = normalize(sum_k blur_m(coverage_k)[y, x] * embedding_k + noise)``, where blur_m is a
-        Gaussian of std ``feature_sigmas(i)[m]`` (none at scale 0), renormalized at the image border, and the noise has
-        std ``noise_std`` per component. To keep one large frame fast, the noise of a pixel is the sum of two rows of
-        a per-scene bank of Gaussian vectors (each scaled by 1/sqrt(2)) chosen from (seed, frame, scale): Gaussian per
-        component, independent between pixels unless they share a row. Pass ``frame`` to skip re-casting rays.
+        ``feature[m, y, x] = normalize(sum_k blur_m(coverage_k)[y, x] * embedding_k + noise)``: coverage_k is the
+        fraction of the feature pixel covered by instance k (its one-hot mask when feature_downscale == 1), blur_m a
+        Gaussian of std ``feature_sigmas(i)[m]`` feature pixels (none at scale 0) renormalized at the border, and the
+        noise Gaussian with std ``noise_std`` per component, fixed by (seed, frame, scale).
+
+        Drawing M*h*w*D fresh normals costs seconds per large frame on CPU, so each map takes its noise vectors from a
+        per-scene bank of Gaussian rows, shuffled per (frame, scale) and picked without replacement: within one map the
+        noise is i.i.d.; maps share rows in different places (a row is reused only by maps with more than 65536 pixels).
+
+        Args:
+            i: frame index.
+            frame: ``render_frame(i)``, to skip casting the rays again.
+            out: optional C-contiguous float32 [M, h, w, D] array to write into and return (no new 1 GB allocation per
+                large frame when streaming).
         """
-        return self._features(self._check_index(i), frame, range(self.config.num_scales))
+        return self._features(self._check_index(i), frame, range(self.config.num_scales), out)
 
     def features_at_scale(self, i: int, m: int, frame: SyntheticFrame | None = None) -> Float[np.ndarray, "h w D"]:
-        """``features(i)[m]`` computed alone (1/M of the memory), for streaming one scale at a time."""
+        """``features(i)[m]`` computed alone (1/M of the time and memory), for streaming one scale at a time."""
         if not 0 <= m < self.config.num_scales:
             raise IndexError(f"Scale index {m} is out of range for {self.config.num_scales} scales.")
-        return self._features(self._check_index(i), frame, [m])[0]
+        return self._features(self._check_index(i), frame, [m], None)[0]
 
-    def _features(self, i: int, frame: SyntheticFrame | None, scale_indices) -> np.ndarray:
+    def _features(self, i: int, frame: SyntheticFrame | None, scale_indices, out: np.ndarray | None) -> np.ndarray:
         import torch
 
         ids, depth = self._ids_and_depth(i, frame)
-        if ids.shape != (self.config.image_height, self.config.image_width):
-            raise ValueError(
-                f"frame.instance_ids has shape {ids.shape}, expected {(self.config.image_height, self.config.image_width)}."
-            )
-        h, w, d = self.feature_height, self.feature_width, self.feature_dim
+        image_shape = (self.config.image_height, self.config.image_width)
+        if ids.shape != image_shape or depth.shape != image_shape:
+            raise ValueError(f"frame has ids {ids.shape} and depth {depth.shape}; expected {image_shape} for both.")
+        h, w, d, n = self.feature_height, self.feature_width, self.feature_dim, self.feature_height * self.feature_width
+        shape = (len(scale_indices), h, w, d)
+        if out is None:
+            out = np.empty(shape, dtype=np.float32)
+        elif out.shape != shape or out.dtype != np.float32 or not out.flags.c_contiguous:
+            raise ValueError(f"out must be a C-contiguous float32 array of shape {shape}, got {out.dtype} {out.shape}.")
+        result = torch.from_numpy(out).view(len(scale_indices), n, d)
         coverage = torch.from_numpy(self._coverage(ids))
         focal = self.intrinsics()["fl_y"] / self.config.feature_downscale
         sigmas = self.scales * focal / float(np.median(depth))
         embeddings = torch.from_numpy(self.embeddings)
         bank = self._get_noise_bank()
-        out = torch.empty((len(scale_indices), h * w, d), dtype=torch.float32)
-        noise = torch.empty((h * w, d), dtype=torch.float32)
-        other = torch.empty((h * w, d), dtype=torch.float32)
         for j, m in enumerate(scale_indices):
-            weights = (
-                coverage
-                if sigmas[m] == 0
-                else _gaussian_matrix(h, sigmas[m]) @ coverage @ _gaussian_matrix(w, sigmas[m]).T
-            )
-            weights = weights.permute(1, 2, 0).reshape(h * w, self.num_instances)
-            if bank is None:
-                torch.matmul(weights, embeddings, out=out[j])
-            else:
+            weights = coverage
+            if sigmas[m] > 0:
+                weights = _gaussian_matrix(h, sigmas[m]) @ coverage @ _gaussian_matrix(w, sigmas[m]).T
+            weights = weights.permute(1, 2, 0).reshape(n, self.num_instances)
+            if bank is not None:
                 seed = int(np.random.SeedSequence([self.config.seed, 3, i, m]).generate_state(1)[0])
-                rows = torch.randint(bank.shape[0], (2, h * w), generator=torch.Generator().manual_seed(seed))
-                torch.index_select(bank, 0, rows[0], out=noise)
-                torch.index_select(bank, 0, rows[1], out=other)
-                noise.add_(other)
-                torch.addmm(noise, weights, embeddings, out=out[j])
-            out[j].div_(out[j].norm(dim=1, keepdim=True).clamp_min_(1e-12))
-        return out.reshape(len(scale_indices), h, w, d).numpy()
+                generator = torch.Generator().manual_seed(seed)
+                if n <= len(bank):
+                    rows = torch.randperm(len(bank), generator=generator)[:n]
+                else:
+                    rows = torch.randint(len(bank), (n,), generator=generator)
+            # Chunks of pixels keep gather, mix and normalize in cache: a third of the time of whole-map passes.
+            for start in range(0, n, _PIXEL_CHUNK):
+                stop = min(start + _PIXEL_CHUNK, n)
+                chunk = result[j, start:stop]
+                if bank is None:
+                    torch.matmul(weights[start:stop], embeddings, out=chunk)
+                else:
+                    torch.index_select(bank, 0, rows[start:stop], out=chunk)
+                    chunk.addmm_(weights[start:stop], embeddings)
+                chunk.div_(torch.linalg.vector_norm(chunk, dim=1, keepdim=True).clamp_min_(1e-12))
+        return out
 
     def _get_noise_bank(self):
-        """torch [_NOISE_BANK_SIZE, D] Gaussian rows of std noise_std / sqrt(2), or None when noise_std == 0."""
+        """torch [P, D] Gaussian rows of std noise_std, P = min(h * w, 65536); None when noise_std == 0."""
         import torch
 
         if self.config.noise_std == 0:
             return None
         if self._noise_bank is None:
-            generator = torch.Generator().manual_seed(
-                int(np.random.SeedSequence([self.config.seed, 4]).generate_state(1)[0])
-            )
-            bank = torch.randn((_NOISE_BANK_SIZE, self.feature_dim), generator=generator)
-            self._noise_bank = bank.mul_(self.config.noise_std / math.sqrt(2.0))
+            rows = min(self.feature_height * self.feature_width, _MAX_NOISE_BANK_ROWS)
+            seed = int(np.random.SeedSequence([self.config.seed, 4]).generate_state(1)[0])
+            bank = torch.randn((rows, self.feature_dim), generator=torch.Generator().manual_seed(seed))
+            self._noise_bank = bank.mul_(self.config.noise_std)
         return self._noise_bank
 
     # -- writing --------------------------------------------------------------------------------------------------

@@ -1,0 +1,142 @@
+import json
+
+import numpy as np
+import pytest
+
+from vqff_ns import VQFeatureField
+from vqff_ns.vqff import FORMAT_VERSION, FeatureSet, VQFFFormatError, smallest_uint_dtype
+
+
+def test_round_trip(small_vqff):
+    vqff, path, _ = small_vqff
+    loaded = VQFeatureField.load(path)
+    assert loaded.num_frames == 6 and loaded.num_scales == 2
+    assert loaded.frame_names == [f"frame_{i:03d}" for i in range(6)]
+    assert loaded.batches == [0, 4, 6]
+    np.testing.assert_array_equal(loaded.labels, vqff.labels)
+    np.testing.assert_array_equal(loaded.superpixel_counts, vqff.superpixel_counts)
+    np.testing.assert_array_equal(loaded.camera_to_worlds, np.stack([np.eye(4) * (i + 1) for i in range(6)]))
+    fs, fs2 = vqff.default_set, loaded.default_set
+    np.testing.assert_array_equal(fs.codebook, fs2.codebook)
+    np.testing.assert_array_equal(fs.tables, fs2.tables)
+    assert fs2.scales == [0.0, 0.5] and fs2.codebook.dtype == np.float16
+    assert loaded.metadata["quantization"]["batch_size"] == 4
+
+
+def test_decode_is_codebook_gathered_through_tables(small_vqff):
+    vqff, _, frames = small_vqff
+    fs = vqff.default_set
+    for frame, scale in [(0, 0), (5, 1), (3, 1)]:
+        decoded = vqff.decode(frame, scale)
+        ref = fs.codebook[fs.scale_offsets[scale] + fs.tables[frame, scale][vqff.labels[frame]]]
+        np.testing.assert_array_equal(decoded, ref.astype(np.float32))
+        assert decoded.shape == (48, 64, 16) and decoded.dtype == np.float32
+        original = frames[frame].features["clip"][scale].numpy()
+        original /= np.linalg.norm(original, axis=-1, keepdims=True)
+        assert (decoded * original).sum(-1).mean() > 0.97
+    assert np.array_equal(vqff.decode("frame_002", 0), vqff.decode(2, 0))
+
+
+def test_storage_is_small_and_dtypes_minimal(small_vqff):
+    vqff, _, _ = small_vqff
+    assert vqff.labels.dtype == np.uint16
+    assert vqff.default_set.tables.dtype == np.uint8
+    report = vqff.memory_report()
+    assert report["total_bytes"] < report["feature_sets"]["clip"]["uncompressed_float32_bytes"] / 10
+    assert smallest_uint_dtype(255) == np.uint8 and smallest_uint_dtype(256) == np.uint16
+    assert smallest_uint_dtype(70000) == np.uint32
+
+
+def test_atomic_write_leaves_no_temp_files(small_vqff, tmp_path):
+    vqff, _, _ = small_vqff
+    out = tmp_path / "sub" / "copy.vqff"
+    vqff.save(out)
+    assert sorted(p.name for p in out.parent.iterdir()) == ["copy.vqff"]
+    assert not (tmp_path / "small.vqff.parts").exists()  # shards removed after finalize
+
+
+def test_file_is_safetensors_without_pickle(small_vqff):
+    _, path, _ = small_vqff
+    raw = path.read_bytes()
+    header = json.loads(raw[8 : 8 + int.from_bytes(raw[:8], "little")])
+    assert json.loads(header["__metadata__"]["vqff"])["version"] == FORMAT_VERSION
+    assert b"\x80\x04\x95" not in raw[:64]  # no pickle protocol-4 opcode at the start
+
+
+def test_truncated_file(small_vqff, tmp_path):
+    _, path, _ = small_vqff
+    bad = tmp_path / "bad.vqff"
+    bad.write_bytes(path.read_bytes()[: len(path.read_bytes()) // 2])
+    with pytest.raises(VQFFFormatError, match="truncated|corrupt"):
+        VQFeatureField.load(bad)
+    bad.write_bytes(b"\x01\x02")
+    with pytest.raises(VQFFFormatError, match="truncated"):
+        VQFeatureField.load(bad)
+
+
+def test_corrupt_header(small_vqff, tmp_path):
+    _, path, _ = small_vqff
+    raw = bytearray(path.read_bytes())
+    raw[10:20] = b"\xff" * 10
+    bad = tmp_path / "bad.vqff"
+    bad.write_bytes(bytes(raw))
+    with pytest.raises(VQFFFormatError):
+        VQFeatureField.load(bad)
+
+
+def _rewrite_metadata(path, out, change):
+    from safetensors.numpy import load, save
+
+    raw = path.read_bytes()
+    header = json.loads(raw[8 : 8 + int.from_bytes(raw[:8], "little")])
+    meta = json.loads(header["__metadata__"]["vqff"])
+    change(meta)
+    out.write_bytes(save(load(raw), metadata={"vqff": json.dumps(meta)}))
+
+
+def test_unknown_version(small_vqff, tmp_path):
+    _, path, _ = small_vqff
+    bad = tmp_path / "future.vqff"
+    _rewrite_metadata(path, bad, lambda m: m.update(version=FORMAT_VERSION + 1))
+    with pytest.raises(VQFFFormatError, match="version 2 is not supported"):
+        VQFeatureField.load(bad)
+
+
+def test_not_a_vqff(tmp_path):
+    from safetensors.numpy import save_file
+
+    other = tmp_path / "other.safetensors"
+    save_file({"x": np.zeros(3, np.float32)}, other)
+    with pytest.raises(VQFFFormatError, match="not a .vqff"):
+        VQFeatureField.load(other)
+    with pytest.raises(FileNotFoundError, match="not found"):
+        VQFeatureField.load(tmp_path / "missing.vqff")
+
+
+def test_mismatched_names_and_shapes(small_vqff, tmp_path):
+    vqff, path, _ = small_vqff
+    bad = tmp_path / "names.vqff"
+    _rewrite_metadata(path, bad, lambda m: m.update(frame_names=m["frame_names"][:-1]))
+    with pytest.raises(VQFFFormatError, match="5 frame names for 6 frames"):
+        VQFeatureField.load(bad)
+    fs = vqff.default_set
+    with pytest.raises(VQFFFormatError, match="tables must be"):
+        VQFeatureField(vqff.labels, vqff.superpixel_counts, {"x": FeatureSet("x", fs.codebook, fs.scale_offsets, fs.tables[:3], fs.scales)}, vqff.frame_names)
+    with pytest.raises(VQFFFormatError, match="points past"):
+        tables = fs.tables.copy()
+        tables[0, 0, 0] = fs.scale_codebook_sizes()[0]
+        VQFeatureField(vqff.labels, vqff.superpixel_counts, {"x": FeatureSet("x", fs.codebook, fs.scale_offsets, tables, fs.scales)}, vqff.frame_names)
+    with pytest.raises(VQFFFormatError, match="scale values"):
+        VQFeatureField(vqff.labels, vqff.superpixel_counts, {"x": FeatureSet("x", fs.codebook, fs.scale_offsets, fs.tables, [0.0])}, vqff.frame_names)
+
+
+def test_lookup_errors(small_vqff):
+    vqff, _, _ = small_vqff
+    with pytest.raises(KeyError, match="no feature set 'dino'"):
+        vqff.decode(0, 0, feature_set="dino")
+    with pytest.raises(KeyError, match="no frame named"):
+        vqff.decode("nope", 0)
+    with pytest.raises(IndexError, match="out of range"):
+        vqff.decode(6, 0)
+    with pytest.raises(IndexError, match="scale 2 out of range"):
+        vqff.decode(0, 2)
