@@ -57,3 +57,12 @@ def small_vqff(blocky_frame, tmp_path):
         lambda i: frames[i], 6, {"clip": FeatureSetInfo(scales=[0.0, 0.5])}, config, path, progress=False
     )
     return vqff, path, frames
+
+
+@pytest.fixture(scope="session")
+def synthetic_dir(tmp_path_factory):
+    """The default (CI-sized) synthetic scene written as a dataset with ground-truth features."""
+    from vqff_ns.synthetic import SyntheticScene, SyntheticSceneConfig
+
+    scene = SyntheticScene(SyntheticSceneConfig())
+    return scene.write(tmp_path_factory.mktemp("synthetic") / "scene", write_features=True), scene

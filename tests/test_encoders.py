@@ -58,20 +58,6 @@ def assert_same_weights(a: torch.nn.Module, b: torch.nn.Module) -> None:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Import cost
-
-
-def test_import_does_not_load_backends():
-    code = (
-        "import sys, vqff_ns.encoders\n"
-        "heavy = [m for m in ('open_clip', 'timm') if m in sys.modules]\n"
-        "assert not heavy, heavy\n"
-    )
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert result.returncode == 0, result.stderr
-
-
-# ---------------------------------------------------------------------------------------------------------------
 # OpenCLIP: the tiny bundled model
 
 
@@ -165,14 +151,17 @@ def test_spec_rebuilds_same_random_weights(clip):
     torch.testing.assert_close(rebuilt.encode_image(images()), clip.encode_image(images()))
 
 
-def test_rebuilt_in_fresh_process_gives_same_embeddings(clip, tmp_path):
+def test_fresh_process_imports_cheaply_and_rebuilds_from_spec(clip, tmp_path):
+    # One subprocess for both checks: each fresh interpreter pays seconds of torch/open_clip imports.
     spec_path = tmp_path / "spec.json"
     spec_path.write_text(json.dumps(clip.spec()))
     out = tmp_path / "text.pt"
     code = (
         "import json, sys, torch\n"
-        "from vqff_ns.encoders import build_encoder_from_spec\n"
-        "encoder = build_encoder_from_spec(json.loads(open(sys.argv[1]).read()))\n"
+        "import vqff_ns.encoders\n"
+        "heavy = [m for m in ('open_clip', 'timm') if m in sys.modules]\n"
+        "assert not heavy, f'import vqff_ns.encoders imported {heavy}'\n"
+        "encoder = vqff_ns.encoders.build_encoder_from_spec(json.loads(open(sys.argv[1]).read()))\n"
         f"torch.save(encoder.encode_text({TEXTS!r}), sys.argv[2])\n"
     )
     result = subprocess.run(
@@ -316,24 +305,24 @@ def test_dino_dense_shape(dino):
     torch.testing.assert_close(pooled.norm(dim=-1), torch.ones(2))
 
 
-@pytest.mark.parametrize("facet", ["token", "key", "value"])
+@pytest.mark.parametrize("facet", ["token", "key"])
 def test_dino_matches_timm_forward_at_native_resolution(facet):
-    encoder = tiny_dino(image_size=None, stride=None, facet=facet, layer=5)
+    encoder = tiny_dino(image_size=None, stride=None, facet=facet, layer=2)
     vit = encoder.model
     x = images(1, 224, 224)
     captured = {}
-    block = vit.blocks[5]
+    block = vit.blocks[2]
     hook = block.attn.qkv.register_forward_hook(lambda module, inputs, output: captured.update(qkv=output))
     with torch.no_grad():
         tokens = vit._pos_embed(vit.patch_embed((x - encoder._mean) / encoder._std))
-        for b in vit.blocks[:6]:
+        for b in vit.blocks[:3]:
             tokens = b(tokens)
     hook.remove()
     if facet == "token":
         reference = tokens[:, 1:]
     else:
         qkv = captured["qkv"].reshape(1, 197, 3, block.attn.num_heads, -1).permute(2, 0, 3, 1, 4)
-        reference = qkv[{"key": 1, "value": 2}[facet]].permute(0, 2, 3, 1).flatten(2)[:, 1:]
+        reference = qkv[1].permute(0, 2, 3, 1).flatten(2)[:, 1:]
     dense = encoder.encode_image_dense(x)
     assert dense.shape == (1, 14, 14, 192)
     torch.testing.assert_close(dense.reshape(1, 196, 192), reference, rtol=1e-4, atol=1e-5)

@@ -177,7 +177,7 @@ class Query:
 class Info:
     """Describe a VQ-FF: frames, scales, codebook sizes, bytes in total and per frame, index bits."""
 
-    path: Path
+    path: tyro.conf.Positional[Path]
     """The .vqff file."""
     json: bool = False
     """Print JSON instead of a table."""

@@ -56,7 +56,11 @@ def run_demo(
         threshold = RANDOM_WEIGHTS_THRESHOLD if clip_pretrained is None else PRETRAINED_THRESHOLD
 
     config = SyntheticSceneConfig(
-        num_frames=num_frames, image_height=image_size[0], image_width=image_size[1], num_scales=num_scales, feature_dim=encoder.dim
+        num_frames=num_frames,
+        image_height=image_size[0],
+        image_width=image_size[1],
+        num_scales=num_scales,
+        feature_dim=encoder.dim,
     )
     names = SyntheticScene(config).instance_names
     with torch.no_grad():
@@ -68,7 +72,7 @@ def run_demo(
     scene_dir = scene.write(output_dir / "scene", write_features=True)
 
     source = PrecomputedFeatures(scene_dir / "images", scene_dir / "features", set_name="clip")
-    quant = QuantizerConfig(superpixels=SuperpixelConfig(n_superpixels=n_superpixels), batch_size=8, device=device)
+    quant = QuantizerConfig(superpixels=SuperpixelConfig(n_superpixels=n_superpixels), device=device)
     vqff_path = output_dir / "scene.vqff"
     t = time.perf_counter()
     vqff = quantize_frames(
@@ -98,13 +102,19 @@ def run_demo(
         if gt.any() or result.mask_area[i] > 0:
             ious.append(mask_iou(result.mask(i), gt))
             ious_dense.append(mask_iou(rel > threshold, gt))
-        cosines.append(float(np.mean([cosine_similarity_maps(vqff.decode(i, m), original[m]).mean() for m in range(vqff.num_scales)])))
+        cosines.append(
+            float(
+                np.mean([cosine_similarity_maps(vqff.decode(i, m), original[m]).mean() for m in range(vqff.num_scales)])
+            )
+        )
     report = {
         "prompt": prompt,
         "threshold": threshold,
         "encoder": encoder.spec(),
         "frames": vqff.num_frames,
-        "frames_with_object": int(sum(1 for i in range(vqff.num_frames) if (scene.instance_ids_at_feature_resolution(i) == target).any())),
+        "frames_with_object": int(
+            sum(1 for i in range(vqff.num_frames) if (scene.instance_ids_at_feature_resolution(i) == target).any())
+        ),
         "mean_iou_vqff": float(np.mean(ious)) if ious else 0.0,
         "mean_iou_uncompressed": float(np.mean(ious_dense)) if ious_dense else 0.0,
         "mean_cosine_decoded": float(np.mean(cosines)),

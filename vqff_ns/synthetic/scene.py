@@ -42,8 +42,6 @@ SCENE_FORMAT_VERSION = 1
 
 _MAX_NOISE_BANK_ROWS = 65536
 """Most rows of the per-scene bank of Gaussian noise vectors that feature noise is drawn from (see ``features``)."""
-_PIXEL_CHUNK = 1024
-"""Pixels per step when mixing features, so that one step's [chunk, D] block stays in cache."""
 
 _EPS = 1e-6
 
@@ -626,16 +624,13 @@ class SyntheticScene:
                     rows = torch.randperm(len(bank), generator=generator)[:n]
                 else:
                     rows = torch.randint(len(bank), (n,), generator=generator)
-            # Chunks of pixels keep gather, mix and normalize in cache: a third of the time of whole-map passes.
-            for start in range(0, n, _PIXEL_CHUNK):
-                stop = min(start + _PIXEL_CHUNK, n)
-                chunk = result[j, start:stop]
-                if bank is None:
-                    torch.matmul(weights[start:stop], embeddings, out=chunk)
-                else:
-                    torch.index_select(bank, 0, rows[start:stop], out=chunk)
-                    chunk.addmm_(weights[start:stop], embeddings)
-                chunk.div_(torch.linalg.vector_norm(chunk, dim=1, keepdim=True).clamp_min_(1e-12))
+            # In place, whole maps: small per-chunk ops stall torch's thread pool when the CPU is shared.
+            if bank is None:
+                torch.matmul(weights, embeddings, out=result[j])
+            else:
+                torch.index_select(bank, 0, rows, out=result[j])
+                result[j].addmm_(weights, embeddings)
+            result[j].div_(torch.linalg.vector_norm(result[j], dim=1, keepdim=True).clamp_min_(1e-12))
         return out
 
     def _get_noise_bank(self):

@@ -1,0 +1,156 @@
+import numpy as np
+import pytest
+import torch
+
+from vqff_ns import VQFeatureField
+from vqff_ns.data.precomputed import PrecomputedFeatures
+from vqff_ns.eval.metrics import dense_query, mask_iou
+from vqff_ns.quantize.quantizer import FeatureSetInfo, QuantizerConfig, quantize_batch, quantize_frames
+from vqff_ns.quantize.superpixels import SuperpixelConfig, patch_size_for_segments
+from vqff_ns.query.masks import QueryEngine
+
+CONFIG = QuantizerConfig(superpixels=SuperpixelConfig(1024, backend="skimage"), batch_size=4)
+
+
+def quantize_scene(scene_dir, out, config=CONFIG, **kwargs):
+    source = PrecomputedFeatures(scene_dir / "images", scene_dir / "features", set_name="gt")
+    info = {"gt": FeatureSetInfo(scales=[float(v) for v in range(source.num_scales)])}
+    return quantize_frames(source.frame, len(source), info, config, out, progress=False, **kwargs), source
+
+
+def test_synthetic_scene_masks_match_ground_truth(synthetic_dir, tmp_path):
+    scene_dir, scene = synthetic_dir
+    vqff, source = quantize_scene(scene_dir, tmp_path / "scene.vqff")
+    assert vqff.num_frames == scene.num_frames and vqff.frame_names == scene.frame_names
+    engine = QueryEngine(vqff)
+    ious, dense_ious = [], []
+    for name in scene.object_names:
+        k = scene.instance_names.index(name)
+        negatives = np.delete(scene.embeddings, k, axis=0)  # every other instance of the scene
+        result = engine.query(scene.embeddings[k], negatives, threshold=0.5)
+        for i in range(vqff.num_frames):
+            gt = scene.instance_ids_at_feature_resolution(i) == k
+            if gt.sum() < 20:
+                continue
+            ious.append(mask_iou(result.mask(i), gt))
+            _, _, rel = dense_query(source.features(i), scene.embeddings[k], negatives)
+            dense_ious.append(mask_iou(rel > 0.5, gt))
+    # With every other instance as a negative the uncompressed maps give the instances exactly; the VQ-FF loses
+    # only what superpixel boundaries and the shared codebook cost.
+    assert np.mean(dense_ious) > 0.97
+    assert np.mean(ious) > 0.8
+
+
+def test_fidelity_of_decoded_maps(synthetic_dir, tmp_path):
+    scene_dir, scene = synthetic_dir
+    vqff, source = quantize_scene(scene_dir, tmp_path / "scene.vqff")
+    # The maps carry iid noise; a perfect denoised reconstruction has cosine ~1/sqrt(1 + D sigma^2) to them.
+    ceiling = 1.0 / np.sqrt(1.0 + scene.embeddings.shape[1] * scene.config.noise_std**2)
+    cosines = []
+    for i in (0, 5, 11):
+        original = source.features(i)
+        original /= np.linalg.norm(original, axis=-1, keepdims=True)
+        cosines.append([(vqff.decode(i, m) * original[m]).sum(-1).mean() for m in range(vqff.num_scales)])
+    # Blended (large) scales vary inside a superpixel, so they lose a little more than sharp ones.
+    assert np.min(cosines) > ceiling - 0.09
+    assert np.mean(cosines) > ceiling - 0.05
+
+
+def test_patch_baseline_runs_at_equal_codebook_size(synthetic_dir, tmp_path):
+    scene_dir, _ = synthetic_dir
+    sp, _ = quantize_scene(scene_dir, tmp_path / "sp.vqff")
+    # SLIC returns fewer segments than asked: match the patch grid to the superpixels actually made.
+    mean_segments = float((sp.superpixel_counts > 0).sum(axis=1).mean())
+    patch_size = patch_size_for_segments(*sp.image_size, int(mean_segments))
+    patch, _ = quantize_scene(
+        scene_dir, tmp_path / "patch.vqff", QuantizerConfig(batch_size=4, local_quantizer="patch", patch_size=patch_size)
+    )
+    ratio = patch.default_set.codebook_size / sp.default_set.codebook_size
+    assert 0.7 < ratio < 1.4
+
+
+class Interrupt(Exception):
+    pass
+
+
+def test_resume_gives_the_same_file(synthetic_dir, tmp_path):
+    scene_dir, _ = synthetic_dir
+    full_path = tmp_path / "full.vqff"
+    quantize_scene(scene_dir, full_path)
+
+    source = PrecomputedFeatures(scene_dir / "images", scene_dir / "features", set_name="gt")
+    info = {"gt": FeatureSetInfo(scales=[float(v) for v in range(source.num_scales)])}
+    calls = []
+
+    def crashing(i):
+        calls.append(i)
+        if i == 9:
+            raise Interrupt("simulated crash in batch 2")
+        return source.frame(i)
+
+    out = tmp_path / "resumed.vqff"
+    with pytest.raises(Interrupt):
+        quantize_frames(crashing, len(source), info, CONFIG, out, progress=False)
+    assert not out.exists()  # no partial output file
+    assert (tmp_path / "resumed.vqff.parts" / "batch_00001.safetensors").exists()
+    calls.clear()
+    quantize_frames(lambda i: (calls.append(i), source.frame(i))[1], len(source), info, CONFIG, out, progress=False, resume=True)
+    assert min(calls) == 8  # finished batches 0 and 1 were not recomputed
+    assert out.read_bytes() == full_path.read_bytes()
+    assert not (tmp_path / "resumed.vqff.parts").exists()
+
+
+def test_resume_refuses_a_different_job(synthetic_dir, tmp_path):
+    scene_dir, _ = synthetic_dir
+    source = PrecomputedFeatures(scene_dir / "images", scene_dir / "features", set_name="gt")
+    info = {"gt": FeatureSetInfo(scales=[float(v) for v in range(source.num_scales)])}
+
+    def crashing(i):
+        if i == 5:
+            raise Interrupt()
+        return source.frame(i)
+
+    out = tmp_path / "job.vqff"
+    with pytest.raises(Interrupt):
+        quantize_frames(crashing, len(source), info, CONFIG, out, progress=False)
+    other = QuantizerConfig(superpixels=SuperpixelConfig(256), batch_size=4)
+    with pytest.raises(ValueError, match="different job"):
+        quantize_frames(source.frame, len(source), info, other, out, progress=False, resume=True)
+
+
+def test_batch_input_errors(blocky_frame):
+    from vqff_ns.quantize.quantizer import FrameInput
+
+    image, _, _, feats = blocky_frame
+    a = FrameInput("a", image, {"clip": torch.from_numpy(feats)})
+    b = FrameInput("b", image, {"clip": torch.from_numpy(feats[:, :20])})
+    with pytest.raises(ValueError, match="share one resolution"):
+        quantize_batch([a, b], CONFIG)
+    c = FrameInput("c", image, {"dino": torch.from_numpy(feats)})
+    with pytest.raises(ValueError, match="feature sets"):
+        quantize_batch([a, c], CONFIG)
+    with pytest.raises(ValueError, match="at least one frame"):
+        quantize_batch([], CONFIG)
+
+
+def test_precomputed_source_errors(synthetic_dir, tmp_path):
+    scene_dir, _ = synthetic_dir
+    feats = tmp_path / "features"
+    feats.mkdir()
+    with pytest.raises(ValueError, match="do not match"):
+        PrecomputedFeatures(scene_dir / "images", feats)
+    for p in (scene_dir / "features").glob("*.npy"):
+        np.save(feats / p.name, np.zeros((3, 4), np.float32))
+    with pytest.raises(ValueError, match=r"\[M, H, W, D\]"):
+        PrecomputedFeatures(scene_dir / "images", feats)
+    with pytest.raises(FileNotFoundError, match="images directory"):
+        PrecomputedFeatures(tmp_path / "nope", feats)
+
+
+def test_loaded_file_queries_like_the_built_one(synthetic_dir, tmp_path):
+    scene_dir, scene = synthetic_dir
+    vqff, _ = quantize_scene(scene_dir, tmp_path / "scene.vqff")
+    loaded = VQFeatureField.load(tmp_path / "scene.vqff")
+    a = QueryEngine(vqff).query(scene.embeddings[2], scene.embeddings[:2])
+    b = QueryEngine(loaded).query(scene.embeddings[2], scene.embeddings[:2])
+    np.testing.assert_array_equal(a.mask_area, b.mask_area)
