@@ -82,6 +82,8 @@ def test_features_shape_dtype_and_unit_norm(scene: SyntheticScene, frames: list[
     out = np.full((4, 96, 128, 64), np.nan, dtype=np.float32)
     assert scene.features(3, frames[3], out=out) is out
     np.testing.assert_array_equal(out, features)
+    with pytest.raises(ValueError, match="out must be"):
+        scene.features(3, frames[3], out=np.empty((4, 96, 128, 32), dtype=np.float32))
 
 
 def test_rendering_is_independent_of_the_order_of_calls(scene: SyntheticScene, frames: list[SyntheticFrame]) -> None:
@@ -144,6 +146,12 @@ def test_cameras_look_at_the_scene_centre(scene: SyntheticScene) -> None:
     # Consecutive cameras are close: an arc, not random poses.
     steps = [np.linalg.norm(scene.camera_to_world(i + 1)[:3, 3] - scene.camera_to_world(i)[:3, 3]) for i in range(11)]
     assert max(steps) == pytest.approx(min(steps)) and max(steps) < cfg.orbit_radius
+
+
+def test_partial_arc_ends_at_its_last_frame() -> None:
+    scene = SyntheticScene(SyntheticSceneConfig(num_frames=5, arc_degrees=90.0, arc_start_degrees=30.0))
+    azimuths = [math.degrees(math.atan2(*scene.camera_to_world(i)[1::-1, 3])) for i in range(5)]
+    np.testing.assert_allclose(azimuths, [30.0, 52.5, 75.0, 97.5, 120.0])
 
 
 def test_depth_reprojects_into_the_next_frame(scene: SyntheticScene, frames: list[SyntheticFrame]) -> None:
@@ -282,6 +290,7 @@ def test_missing_or_inconsistent_embeddings_raise(scene: SyntheticScene) -> None
         {"fov_degrees": 180.0},
         {"orbit_radius": 10.0},
         {"layout_radius": 0.2},
+        {"arc_degrees": 0.0},
     ],
 )
 def test_invalid_config_raises(overrides: dict) -> None:

@@ -604,8 +604,10 @@ class SyntheticScene:
         shape = (len(scale_indices), h, w, d)
         if out is None:
             out = np.empty(shape, dtype=np.float32)
-        elif out.shape != shape or out.dtype != np.float32 or not out.flags.c_contiguous:
-            raise ValueError(f"out must be a C-contiguous float32 array of shape {shape}, got {out.dtype} {out.shape}.")
+        elif out.shape != shape or out.dtype != np.float32 or not (out.flags.c_contiguous and out.flags.writeable):
+            raise ValueError(
+                f"out must be a writeable C-contiguous float32 array of shape {shape}, got {out.dtype} {out.shape}."
+            )
         result = torch.from_numpy(out).view(len(scale_indices), n, d)
         coverage = torch.from_numpy(self._coverage(ids))
         focal = self.intrinsics()["fl_y"] / self.config.feature_downscale
@@ -747,6 +749,15 @@ def _validate_config(cfg: SyntheticSceneConfig) -> None:
         raise ValueError(f"max_scale and noise_std must be >= 0, got {cfg.max_scale} and {cfg.noise_std}.")
     if not 0 < cfg.fov_degrees < 180:
         raise ValueError(f"fov_degrees must be in (0, 180), got {cfg.fov_degrees}.")
+    if not 0 < cfg.arc_degrees <= 360:
+        raise ValueError(f"arc_degrees must be in (0, 360], got {cfg.arc_degrees}.")
+    if cfg.room_half_extent <= 0 or cfg.room_height <= 0 or cfg.layout_radius < 0:
+        raise ValueError(
+            f"room_half_extent and room_height must be > 0 and layout_radius >= 0, got {cfg.room_half_extent}, "
+            f"{cfg.room_height} and {cfg.layout_radius}."
+        )
+    if not 0 <= cfg.look_at_height < cfg.room_height:
+        raise ValueError(f"look_at_height must be in [0, room_height={cfg.room_height}), got {cfg.look_at_height}.")
     if not 0 < cfg.orbit_height < cfg.room_height:
         raise ValueError(f"orbit_height must be in (0, room_height={cfg.room_height}), got {cfg.orbit_height}.")
     if not 0 < cfg.orbit_radius < cfg.room_half_extent:

@@ -1,0 +1,250 @@
+"""Core VQ-FF benchmark on the synthetic scene, measured in one run against the uncompressed maps.
+
+Reports (JSON to --output, a Markdown summary to stdout):
+  * fidelity: mean cosine of decoded vs original maps per scale, on frames sampled at stride N/20 (the paper's
+    protocol), next to the paper's reference (each map replaced by its own spherical mean);
+  * superpixel vs patch local quantizer at equal codebook size (patch grid matched to the superpixels made);
+  * masks vs ground-truth instance masks (IoU) for the VQ-FF and for the same query on the uncompressed maps;
+  * memory per frame: VQ-FF vs uncompressed float32/float16 maps vs dense int32 index maps + float32 codebook;
+  * query time for all frames (scores + areas; with masks) vs relevancy on the uncompressed maps, per device.
+
+The scene is generated and quantized as a stream: only one batch of feature maps exists at a time.
+
+    python benchmarks/core_benchmark.py --preset small --device cpu --output bench_out/core_small.json
+    python benchmarks/core_benchmark.py --preset large --device cuda --query-devices cpu cuda --skip-patch
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vqff_ns import VQFeatureField
+from vqff_ns.eval.metrics import mask_iou
+from vqff_ns.quantize.local import normalize
+from vqff_ns.quantize.quantizer import FeatureSetInfo, FrameInput, QuantizerConfig, quantize_frames
+from vqff_ns.quantize.superpixels import SuperpixelConfig, patch_size_for_segments
+from vqff_ns.query.masks import QueryEngine
+from vqff_ns.query.relevancy import relevancy
+from vqff_ns.synthetic import SyntheticScene, SyntheticSceneConfig
+
+# noise_std is per component: 0.4 / sqrt(512) gives noise of norm 0.4 (per-pixel cosine ~0.93 to the clean map),
+# the same relative level as the scene's default at D = 64.
+_NOISE_512 = 0.4 / 512**0.5
+PRESETS = {
+    # Laptop run.
+    "small": dict(num_frames=48, image_height=120, image_width=160, num_scales=8, feature_dim=512, noise_std=_NOISE_512),
+    # The paper's LERF setting: 30 scales of 512-d CLIP; 300 frames.
+    "large": dict(num_frames=300, image_height=120, image_width=160, num_scales=30, feature_dim=512, noise_std=_NOISE_512),
+}
+
+
+def sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+class StreamedScene:
+    """Frame source that also measures the uncompressed baseline while each frame's maps exist."""
+
+    def __init__(self, scene: SyntheticScene, device: str, sampled: set[int], threshold: float) -> None:
+        self.scene, self.device, self.sampled, self.threshold = scene, device, sampled, threshold
+        e = torch.from_numpy(scene.embeddings).float().to(device)
+        self.queries = [(k, e[k], torch.cat([e[:k], e[k + 1 :]])) for k in range(2, len(scene.instance_names))]
+        self.dense_seconds = 0.0
+        self.dense_ious: list[float] = []
+        self.originals: dict[int, np.ndarray] = {}  # sampled frames only, float16
+        self.generate_seconds = 0.0
+
+    def __call__(self, i: int) -> FrameInput:
+        t = time.perf_counter()
+        frame = self.scene.render_frame(i)
+        feats = self.scene.features(i, frame)  # [M, H, W, D]
+        ids = self.scene.instance_ids_at_feature_resolution(i, frame)
+        self.generate_seconds += time.perf_counter() - t
+        x = torch.from_numpy(feats).to(self.device)
+        m, h, w, d = x.shape
+        flat = x.reshape(-1, d)
+        for k, pos, neg in self.queries:
+            sync(self.device)
+            t = time.perf_counter()
+            rel = relevancy(flat, pos, neg).reshape(m, h * w)
+            best = rel.amax(dim=1).argmax()
+            mask = (rel[best] > self.threshold).reshape(h, w).cpu().numpy()
+            sync(self.device)
+            self.dense_seconds += time.perf_counter() - t
+            gt = ids == k
+            if gt.sum() >= 20:
+                self.dense_ious.append(mask_iou(mask, gt))
+        if i in self.sampled:
+            self.originals[i] = feats.astype(np.float16)
+        return FrameInput(self.scene.frame_names[i], frame.image, {"clip": x}, self.scene.camera_to_world(i))
+
+
+def fidelity(vqff: VQFeatureField, originals: dict[int, np.ndarray]) -> dict[str, list[float]]:
+    """Per-scale mean cosine of decoded vs original, and of the spherical-mean reference vs original."""
+    ours, reference = [], []
+    for m in range(vqff.num_scales):
+        o_m, r_m = [], []
+        for i, feats in originals.items():
+            orig = normalize(torch.from_numpy(feats[m].astype(np.float32)))
+            dec = torch.from_numpy(vqff.decode(i, m))
+            o_m.append(float((normalize(dec) * orig).sum(-1).mean()))
+            mean = normalize(orig.reshape(-1, orig.shape[-1]).sum(0))
+            r_m.append(float((orig @ mean).mean()))
+        ours.append(statistics.fmean(o_m))
+        reference.append(statistics.fmean(r_m))
+    return {"vqff": ours, "reference_spherical_mean": reference}
+
+
+def vqff_ious(vqff: VQFeatureField, scene: SyntheticScene, threshold: float) -> float:
+    engine = QueryEngine(vqff)
+    ious = []
+    for k in range(2, len(scene.instance_names)):
+        result = engine.query(scene.embeddings[k], np.delete(scene.embeddings, k, axis=0), threshold=threshold)
+        for i in range(vqff.num_frames):
+            gt = scene.instance_ids_at_feature_resolution(i) == k
+            if gt.sum() >= 20:
+                ious.append(mask_iou(result.mask(i), gt))
+    return statistics.fmean(ious)
+
+
+def query_timings(vqff: VQFeatureField, scene: SyntheticScene, device: str, repeats: int) -> dict[str, float]:
+    t = time.perf_counter()
+    engine = QueryEngine(vqff, device=device)
+    sync(device)
+    build = time.perf_counter() - t
+    k = 2
+    pos, neg = scene.embeddings[k], np.delete(scene.embeddings, k, axis=0)
+    engine.query(pos, neg)  # warm-up
+    scores, with_masks = [], []
+    for _ in range(repeats):
+        sync(device)
+        t = time.perf_counter()
+        result = engine.query(pos, neg)
+        scores.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        for i in range(result.num_frames):
+            result.mask(i)
+        with_masks.append(scores[-1] + time.perf_counter() - t)
+    return {
+        "engine_build_s": build,
+        "scores_and_areas_s": statistics.median(scores),
+        "with_all_masks_s": statistics.median(with_masks),
+    }
+
+
+def run_one(scene: SyntheticScene, config: QuantizerConfig, out: Path, args, sampled: set[int]):
+    stream = StreamedScene(scene, args.device, sampled, args.threshold)
+    stages: dict[str, float] = {}
+
+    def on_batch(_: int, batch) -> None:
+        for key, value in batch.timings.items():
+            stages[key] = stages.get(key, 0.0) + value
+
+    if args.device.startswith("cuda"):
+        torch.cuda.reset_peak_memory_stats()
+    t = time.perf_counter()
+    vqff = quantize_frames(
+        stream, scene.num_frames, {"clip": FeatureSetInfo([float(s) for s in scene.scales])}, config, out,
+        progress=not args.quiet, on_batch=on_batch,
+    )
+    total = time.perf_counter() - t
+    stages["source"] = stages.get("source", 0.0) - stream.generate_seconds - stream.dense_seconds
+    stages["generate_scene"] = stream.generate_seconds
+    peak = torch.cuda.max_memory_allocated() / 2**30 if args.device.startswith("cuda") else None
+    return vqff, stream, {"total_s": total, "stages_s": stages, "peak_gpu_gib": peak}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="small")
+    parser.add_argument("--num-frames", type=int, default=None, help="override the preset's frame count")
+    parser.add_argument("--device", default="cpu", help="device for quantization and the dense baseline")
+    parser.add_argument("--query-devices", nargs="+", default=["cpu"])
+    parser.add_argument("--n-superpixels", type=int, default=1024)
+    parser.add_argument("--alpha", type=float, default=0.05)
+    parser.add_argument("--batch-size", type=int, default=16)
+    parser.add_argument("--threshold", type=float, default=0.5)
+    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--skip-patch", action="store_true", help="skip the patch-quantizer comparison")
+    parser.add_argument("--workdir", type=Path, default=Path("bench_out"))
+    parser.add_argument("--output", type=Path, default=None)
+    parser.add_argument("--quiet", action="store_true")
+    args = parser.parse_args()
+
+    preset = dict(PRESETS[args.preset])
+    if args.num_frames:
+        preset["num_frames"] = args.num_frames
+    scene = SyntheticScene(SyntheticSceneConfig(**preset))
+    n = scene.num_frames
+    sampled = set(range(0, n, max(1, n // 20)))
+    args.workdir.mkdir(parents=True, exist_ok=True)
+    report: dict = {
+        "command": " ".join(sys.argv),
+        "machine": {
+            "cpu": platform.processor() or platform.machine(),
+            "cpu_count": torch.get_num_threads(),
+            "gpu": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
+            "torch": torch.__version__,
+        },
+        "scene": preset,
+        "quantizer": {"n_superpixels": args.n_superpixels, "alpha": args.alpha, "batch_size": args.batch_size},
+    }
+
+    sp_config = QuantizerConfig(
+        superpixels=SuperpixelConfig(args.n_superpixels), alpha=args.alpha, batch_size=args.batch_size, device=args.device
+    )
+    vqff, stream, timing = run_one(scene, sp_config, args.workdir / f"core_{args.preset}.vqff", args, sampled)
+    report["quantize"] = {**timing, "seconds_per_frame": timing["total_s"] / n}
+    report["fidelity"] = {"superpixel": fidelity(vqff, stream.originals)}
+    report["iou"] = {"vqff_superpixel": vqff_ious(vqff, scene, args.threshold), "uncompressed": statistics.fmean(stream.dense_ious)}
+    report["dense_query_all_frames_s"] = {args.device: stream.dense_seconds / len(stream.queries)}
+    mem = vqff.memory_report()
+    fs = mem["feature_sets"]["clip"]
+    report["memory_per_frame_bytes"] = {
+        "vqff_total": mem["bytes_per_frame"],
+        "vqff_codebook": fs["codebook_bytes"] / n,
+        "vqff_tables": fs["table_bytes"] / n,
+        "vqff_labels_and_counts": (mem["label_bytes"] + mem["count_bytes"]) / n,
+        "uncompressed_float32": fs["uncompressed_float32_bytes"] / n,
+        "uncompressed_float16": fs["uncompressed_float32_bytes"] / n / 2,
+        "dense_int32_index_maps_plus_float32_codebook": fs["dense_int32_index_maps_plus_float32_codebook_bytes"] / n,
+        "codebook_size": fs["codebook_size"],
+        "index_bits": fs["index_bits"],
+    }
+    report["query"] = {dev: query_timings(vqff, scene, dev, args.repeats) for dev in args.query_devices}
+
+    if not args.skip_patch:
+        segments = float((vqff.superpixel_counts > 0).sum(axis=1).mean())
+        patch = patch_size_for_segments(*vqff.image_size, int(segments))
+        patch_config = QuantizerConfig(
+            local_quantizer="patch", patch_size=patch, alpha=args.alpha, batch_size=args.batch_size, device=args.device
+        )
+        pvqff, pstream, ptiming = run_one(scene, patch_config, args.workdir / f"core_{args.preset}_patch.vqff", args, sampled)
+        report["fidelity"]["patch"] = fidelity(pvqff, pstream.originals)
+        report["iou"]["vqff_patch"] = vqff_ious(pvqff, scene, args.threshold)
+        report["patch_vs_superpixel"] = {
+            "patch_size": patch,
+            "mean_superpixels_per_frame": segments,
+            "codebook_size_superpixel": vqff.default_set.codebook_size,
+            "codebook_size_patch": pvqff.default_set.codebook_size,
+        }
+
+    text = json.dumps(report, indent=2)
+    if args.output:
+        args.output.parent.mkdir(parents=True, exist_ok=True)
+        args.output.write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
