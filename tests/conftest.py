@@ -66,3 +66,64 @@ def synthetic_dir(tmp_path_factory):
 
     scene = SyntheticScene(SyntheticSceneConfig())
     return scene.write(tmp_path_factory.mktemp("synthetic") / "scene", write_features=True), scene
+
+
+@pytest.fixture(scope="session")
+def offline_torch_home(tmp_path_factory):
+    """TORCH_HOME with random-init AlexNet weights under the name LPIPS downloads (no network here or in CI).
+
+    nerfacto/splatfacto build an LPIPS metric at construction; its values are meaningless with these weights, which
+    is fine for tests that only need the models to build.
+    """
+    import os
+
+    import torchvision
+
+    home = tmp_path_factory.mktemp("torch_home")
+    checkpoints = home / "hub" / "checkpoints"
+    checkpoints.mkdir(parents=True)
+    torch.save(torchvision.models.alexnet(weights=None).state_dict(), checkpoints / "alexnet-owt-7be5be79.pth")
+    previous = os.environ.get("TORCH_HOME")
+    os.environ["TORCH_HOME"] = str(home)
+    yield home
+    if previous is None:
+        os.environ.pop("TORCH_HOME", None)
+    else:
+        os.environ["TORCH_HOME"] = previous
+
+
+def tiny_nerfacto_config(data, output_dir, iterations=3):
+    """A CPU nerfacto TrainerConfig with small settings (ENVIRONMENT.md: ~0.3 s/iteration on 2 cores)."""
+    import copy
+
+    from nerfstudio.configs.method_configs import method_configs
+
+    config = copy.deepcopy(method_configs["nerfacto"])
+    config.data = data
+    config.pipeline.datamanager.data = data  # ns-train copies --data here; in-process we do it
+    config.output_dir = output_dir
+    config.max_num_iterations = iterations
+    config.steps_per_save = iterations
+    config.steps_per_eval_batch = 10**6
+    config.steps_per_eval_image = 10**6
+    config.steps_per_eval_all_images = 10**6
+    config.machine.device_type = "cpu"
+    config.vis = "tensorboard"
+    config.viewer.quit_on_train_completion = True
+    config.pipeline.datamanager.train_num_rays_per_batch = 256
+    config.pipeline.datamanager.eval_num_rays_per_batch = 256
+    config.pipeline.model.log2_hashmap_size = 14
+    config.pipeline.model.num_levels = 8
+    config.pipeline.model.max_res = 256
+    config.pipeline.model.eval_num_rays_per_chunk = 4096
+    return config
+
+
+def train(config):
+    """Runs a nerfstudio TrainerConfig in-process; returns the path of its config.yml."""
+    config.set_timestamp()
+    config.save_config()  # ns-train does this before training
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    trainer.train()
+    return config.get_base_dir() / "config.yml"

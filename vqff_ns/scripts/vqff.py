@@ -174,6 +174,62 @@ class Query:
 
 
 @dataclass
+class Export:
+    """Render every view of a trained run batch by batch and quantize it into a VQ-FF (resumable)."""
+
+    load_config: Path
+    """config.yml of the trained run."""
+    output: Path
+    """Output .vqff file."""
+    split: str = "train"
+    """Views to export: 'train', 'eval' or 'all'."""
+    downscale: float = 4.0
+    """Render at 1/downscale of the dataset resolution."""
+    scales: Optional[list[float]] = None
+    """CLIP scales to render (default: the model's)."""
+    feature_sets: Optional[list[str]] = None
+    """Feature sets to export (default: all the model offers)."""
+    output_name: Optional[str] = None
+    """For other nerfstudio models: the output holding the feature map."""
+    superpixel_image: str = "rendered"
+    """Superpixels on the 'rendered' RGB or the 'dataset' image."""
+    quantization: QuantizeArgs = field(default_factory=QuantizeArgs)
+    resume: bool = False
+    """Continue an interrupted export from its last finished batch."""
+
+    def main(self) -> None:
+        from vqff_ns.export.exporter import ExportConfig, export
+
+        if self.split not in ("train", "eval", "all"):
+            raise ValueError(f"--split must be 'train', 'eval' or 'all', got {self.split!r}")
+        if self.superpixel_image not in ("rendered", "dataset"):
+            raise ValueError(f"--superpixel-image must be 'rendered' or 'dataset', got {self.superpixel_image!r}")
+        config = ExportConfig(
+            load_config=self.load_config,
+            output=self.output,
+            split=self.split,  # type: ignore[arg-type]
+            downscale=self.downscale,
+            scales=self.scales,
+            feature_sets=self.feature_sets,
+            output_name=self.output_name,
+            superpixel_image=self.superpixel_image,  # type: ignore[arg-type]
+            quantizer=self.quantization.config(),
+            resume=self.resume,
+        )
+        vqff, stats = export(config)
+        table = Table(title=f"export: {stats.frames} frames in {stats.total_s:.1f} s ({stats.total_s / stats.frames:.3f} s/frame)")
+        table.add_column("stage")
+        table.add_column("s total")
+        table.add_column("s/frame")
+        for stage, seconds in stats.stages.items():
+            table.add_row(stage, f"{seconds:.2f}", f"{seconds / stats.frames:.4f}")
+        if stats.peak_gpu_bytes is not None:
+            table.add_row("peak GPU memory", f"{stats.peak_gpu_bytes / 2**30:.2f} GiB", "")
+        CONSOLE.print(table)
+        print_info(vqff, self.output)
+
+
+@dataclass
 class Info:
     """Describe a VQ-FF: frames, scales, codebook sizes, bytes in total and per frame, index bits."""
 
@@ -306,6 +362,7 @@ def print_info(vqff, path: Path) -> None:
 Commands = Union[
     Annotated[Quantize, tyro.conf.subcommand("quantize")],
     Annotated[Query, tyro.conf.subcommand("query")],
+    Annotated[Export, tyro.conf.subcommand("export")],
     Annotated[Info, tyro.conf.subcommand("info")],
     Annotated[Synth, tyro.conf.subcommand("synth")],
     Annotated[Demo, tyro.conf.subcommand("demo")],

@@ -1,0 +1,67 @@
+import numpy as np
+import pytest
+from conftest import tiny_nerfacto_config, train
+
+from vqff_ns import VQFeatureField
+from vqff_ns.export.exporter import ExportConfig, export
+from vqff_ns.quantize.quantizer import QuantizerConfig
+from vqff_ns.quantize.superpixels import SuperpixelConfig
+
+
+@pytest.fixture(scope="module")
+def nerfacto_run(synthetic_dir, offline_torch_home, tmp_path_factory):
+    scene_dir, _ = synthetic_dir
+    return train(tiny_nerfacto_config(scene_dir, tmp_path_factory.mktemp("outputs"))), scene_dir
+
+
+def export_config(load_config, out, **kwargs):
+    quantizer = QuantizerConfig(superpixels=SuperpixelConfig(64), batch_size=5)
+    return ExportConfig(load_config=load_config, output=out, output_name="rgb", downscale=4, quantizer=quantizer, **kwargs)
+
+
+def test_generic_model_export_by_output_name(nerfacto_run, tmp_path):
+    load_config, scene_dir = nerfacto_run
+    vqff, stats = export(export_config(load_config, tmp_path / "rgb.vqff"), progress=False)
+    loaded = VQFeatureField.load(tmp_path / "rgb.vqff")
+    train_images = sorted(p.stem for p in (scene_dir / "images").glob("*.png"))
+    assert set(loaded.frame_names) <= set(train_images) and loaded.num_frames >= 8
+    assert loaded.image_size == (24, 32)
+    assert loaded.default_set.name == "rgb" and loaded.default_set.dim == 3
+    assert loaded.camera_to_worlds.shape == (loaded.num_frames, 4, 4)
+    assert loaded.metadata["downscale"] == 4
+    assert stats.frames == loaded.num_frames and "render_features" in stats.stages and "global" in stats.stages
+
+
+def test_export_resume_equals_uninterrupted(nerfacto_run, tmp_path, monkeypatch):
+    load_config, _ = nerfacto_run
+    export(export_config(load_config, tmp_path / "full.vqff"), progress=False)
+
+    from vqff_ns.export import exporter
+
+    original = exporter.FieldFrameSource.__call__
+
+    def crash_on_frame_7(self, i):
+        if i == 7:
+            raise KeyboardInterrupt
+        return original(self, i)
+
+    monkeypatch.setattr(exporter.FieldFrameSource, "__call__", crash_on_frame_7)
+    with pytest.raises(KeyboardInterrupt):
+        export(export_config(load_config, tmp_path / "resumed.vqff"), progress=False)
+    assert not (tmp_path / "resumed.vqff").exists()
+    monkeypatch.setattr(exporter.FieldFrameSource, "__call__", original)
+    export(export_config(load_config, tmp_path / "resumed.vqff", resume=True), progress=False)
+    a, b = VQFeatureField.load(tmp_path / "full.vqff"), VQFeatureField.load(tmp_path / "resumed.vqff")
+    np.testing.assert_array_equal(a.labels, b.labels)
+    np.testing.assert_array_equal(a.default_set.tables, b.default_set.tables)
+    np.testing.assert_array_equal(a.default_set.codebook, b.default_set.codebook)
+
+
+def test_export_errors(nerfacto_run, tmp_path):
+    load_config, _ = nerfacto_run
+    with pytest.raises(ValueError, match="render_feature_scales"):
+        export(ExportConfig(load_config=load_config, output=tmp_path / "x.vqff"), progress=False)
+    with pytest.raises(ValueError, match="no 'clip' to export"):
+        export(ExportConfig(load_config=load_config, output=tmp_path / "x.vqff", output_name="clip"), progress=False)
+    with pytest.raises(FileNotFoundError, match="run config not found"):
+        export(export_config(tmp_path / "nope.yml", tmp_path / "x.vqff"), progress=False)

@@ -1,0 +1,290 @@
+"""Export a trained nerfstudio feature field into a VQ-FF, batch by batch (``ns-vqff export``).
+
+The run is loaded with nerfstudio's ``eval_setup``; every view of the chosen split is rendered at a downscale,
+quantized as its batch fills (``quantize.quantizer.quantize_frames``: superpixels, local, global, shard), so only
+one batch of feature maps exists at a time and an interrupted export resumes from the last finished batch.
+
+Two kinds of model are exported:
+
+* models with the multi-scale seam (``vqff-lerf``, ``vqff-langsplat``): ``render_feature_scales(camera, scales,
+  feature=name) -> [M, H, W, D]``, ``default_feature_scales()``, ``feature_encoder_spec(name)`` and optionally
+  ``export_feature_sets() -> {name: scales or None}``;
+* any other nerfstudio model, by naming the output of ``get_outputs_for_camera`` that holds a feature map
+  (``--output-name``), exported as a single-scale feature set.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from jaxtyping import Float, UInt8
+from numpy import ndarray
+from torch import Tensor
+
+from vqff_ns.quantize.quantizer import FeatureSetInfo, FrameInput, QuantizerConfig, quantize_frames
+from vqff_ns.vqff import VQFeatureField
+
+
+@dataclass
+class ExportConfig:
+    """What to render and how to quantize it."""
+
+    load_config: Path
+    """config.yml of the trained run (outputs/<scene>/<method>/<timestamp>/config.yml)."""
+    output: Path
+    """Output .vqff file."""
+    split: Literal["train", "eval", "all"] = "train"
+    """Cameras to export: the training views (default), the eval views, or both (train first)."""
+    downscale: float = 4.0
+    """Render at 1/downscale of the dataset resolution (the paper's code renders at 1/4)."""
+    scales: list[float] | None = None
+    """CLIP scales to render (default: the model's, e.g. 30 from 0 to 1.5 for vqff-lerf)."""
+    feature_sets: list[str] | None = None
+    """Feature sets to export (default: all the model offers, e.g. clip and dino)."""
+    output_name: str | None = None
+    """For models without render_feature_scales: the output holding the feature map, e.g. 'clip'."""
+    superpixel_image: Literal["rendered", "dataset"] = "rendered"
+    """Superpixels on the rendered RGB (consistent with the field) or on the dataset image."""
+    quantizer: QuantizerConfig = field(default_factory=QuantizerConfig)
+    """Local and global quantization."""
+    resume: bool = False
+    """Continue an interrupted export from its last finished batch."""
+    eval_num_rays_per_chunk: int | None = None
+    """Rays per forward pass while rendering (default: the model's)."""
+
+
+@dataclass
+class ExportStats:
+    """Seconds per stage, summed over the export."""
+
+    stages: dict[str, float] = field(default_factory=dict)
+    frames: int = 0
+    total_s: float = 0.0
+    peak_gpu_bytes: int | None = None
+
+    def add(self, key: str, seconds: float) -> None:
+        self.stages[key] = self.stages.get(key, 0.0) + seconds
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _to_uint8(rgb: Float[Tensor, "H W 3"]) -> UInt8[ndarray, "H W 3"]:
+    return (rgb.detach().clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
+
+
+class FieldFrameSource:
+    """Renders frame i of a loaded pipeline: RGB for superpixels and the feature maps of every set.
+
+    Args:
+        pipeline: a loaded nerfstudio pipeline (``eval_setup``).
+        config: export settings.
+    """
+
+    def __init__(self, pipeline, config: ExportConfig) -> None:
+        self.pipeline = pipeline
+        self.model = pipeline.model
+        self.config = config
+        self.device = torch.device(self.model.device)
+        self.cameras, self.image_paths = self._cameras()
+        self.cameras.rescale_output_resolution(1.0 / config.downscale)
+        self.stats = ExportStats()
+        self.sets = self._feature_sets()
+
+    # ------------------------------------------------------------------ views
+    def _cameras(self):
+        dm = self.pipeline.datamanager
+        splits = {"train": ["train"], "eval": ["eval"], "all": ["train", "eval"]}[self.config.split]
+        cameras, paths = [], []
+        for split in splits:
+            if split == "train":
+                outputs = dm.train_dataparser_outputs
+            else:
+                outputs = dm.dataparser.get_dataparser_outputs(split=getattr(dm, "test_split", "test"))
+            cameras.append(outputs.cameras)
+            paths.extend(Path(p) for p in outputs.image_filenames)
+        if len(cameras) == 1:
+            merged = cameras[0]
+        else:
+            from nerfstudio.cameras.cameras import Cameras
+
+            merged = Cameras(
+                camera_to_worlds=torch.cat([c.camera_to_worlds for c in cameras]),
+                fx=torch.cat([c.fx for c in cameras]),
+                fy=torch.cat([c.fy for c in cameras]),
+                cx=torch.cat([c.cx for c in cameras]),
+                cy=torch.cat([c.cy for c in cameras]),
+                width=torch.cat([c.width for c in cameras]),
+                height=torch.cat([c.height for c in cameras]),
+                distortion_params=None if cameras[0].distortion_params is None else torch.cat([c.distortion_params for c in cameras]),
+                camera_type=torch.cat([c.camera_type for c in cameras]),
+            )
+        # A copy: rescaling must not touch the datamanager's cameras.
+        merged = merged[torch.arange(len(merged))]
+        names = [p.stem for p in paths]
+        if len(set(names)) != len(names):
+            # Splits can share stems in odd datasets; keep names unique and stable.
+            names = [f"{i:05d}_{n}" for i, n in enumerate(names)]
+        self.frame_names = names
+        return merged, paths
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.frame_names)
+
+    # ------------------------------------------------------------------ feature sets
+    def _feature_sets(self) -> dict[str, FeatureSetInfo]:
+        model, cfg = self.model, self.config
+        if cfg.output_name is not None:
+            return {cfg.output_name: FeatureSetInfo(scales=[0.0], encoder=None)}
+        if not hasattr(model, "render_feature_scales"):
+            raise ValueError(
+                f"{type(model).__name__} has no render_feature_scales(); export it by naming the output that holds "
+                "its feature map with --output-name (e.g. --output-name clip)"
+            )
+        offered: dict[str, Sequence[float] | None]
+        if hasattr(model, "export_feature_sets"):
+            offered = dict(model.export_feature_sets())
+        else:
+            offered = {"clip": None}
+        wanted = cfg.feature_sets or list(offered)
+        unknown = [s for s in wanted if s not in offered]
+        if unknown:
+            raise ValueError(f"the model offers feature sets {list(offered)}, not {unknown}")
+        sets = {}
+        for name in wanted:
+            scales = offered[name]
+            if name == wanted[0] and cfg.scales is not None:
+                scales = cfg.scales
+            if scales is None:
+                scales = model.default_feature_scales()
+            spec = model.feature_encoder_spec(name) if hasattr(model, "feature_encoder_spec") else None
+            sets[name] = FeatureSetInfo(scales=[float(s) for s in scales], encoder=spec)
+        return sets
+
+    # ------------------------------------------------------------------ rendering
+    @torch.no_grad()
+    def __call__(self, i: int) -> FrameInput:
+        camera = self.cameras[i : i + 1].to(self.device)
+        features: dict[str, Tensor] = {}
+        image = None
+        if self.config.output_name is not None:
+            t = time.perf_counter()
+            outputs = self.model.get_outputs_for_camera(camera)
+            if self.config.output_name not in outputs:
+                raise ValueError(
+                    f"the model's outputs are {sorted(outputs)}; there is no {self.config.output_name!r} to export"
+                )
+            feat = outputs[self.config.output_name]
+            if feat.ndim != 3 or feat.shape[-1] < 2:
+                raise ValueError(
+                    f"output {self.config.output_name!r} has shape {tuple(feat.shape)}; a feature map must be [H, W, D] with D >= 2"
+                )
+            features[self.config.output_name] = feat[None].float()
+            if self.config.superpixel_image == "rendered":
+                image = _to_uint8(outputs["rgb"])
+            _sync(self.device)
+            self.stats.add("render_features", time.perf_counter() - t)
+        else:
+            for name, info in self.sets.items():
+                t = time.perf_counter()
+                features[name] = self.model.render_feature_scales(camera, info.scales, feature=name).float()
+                _sync(self.device)
+                self.stats.add(f"render_{name}", time.perf_counter() - t)
+            if self.config.superpixel_image == "rendered":
+                t = time.perf_counter()
+                image = _to_uint8(self.model.get_outputs_for_camera(camera)["rgb"])
+                _sync(self.device)
+                self.stats.add("render_rgb", time.perf_counter() - t)
+        if image is None:
+            from vqff_ns.data.precomputed import load_image
+
+            image = load_image(self.image_paths[i])
+        c2w = np.eye(4, dtype=np.float32)
+        c2w[:3] = self.cameras.camera_to_worlds[i].cpu().numpy()
+        return FrameInput(self.frame_names[i], image, features, camera_to_world=c2w)
+
+
+def export_pipeline(pipeline, config: ExportConfig, progress: bool = True, job: dict[str, Any] | None = None):
+    """Exports a loaded pipeline; returns (VQFeatureField, ExportStats)."""
+    source = FieldFrameSource(pipeline, config)
+    device = source.device
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+
+    def on_batch(_: int, batch) -> None:
+        for key in ("superpixels", "local", "global", "write"):
+            source.stats.add(key, batch.timings.get(key, 0.0))
+
+    t = time.perf_counter()
+    vqff = quantize_frames(
+        source,
+        source.num_frames,
+        source.sets,
+        config.quantizer,
+        config.output,
+        metadata={
+            "source": "ns-vqff export",
+            "load_config": str(Path(config.load_config).resolve()),
+            "method": type(pipeline.model).__name__,
+            "split": config.split,
+            "downscale": config.downscale,
+            "image_files": [str(p) for p in source.image_paths],
+        },
+        job={**(job or {}), "frames": source.frame_names, "downscale": config.downscale, "split": config.split,
+             "output_name": config.output_name, "superpixel_image": config.superpixel_image},
+        resume=config.resume,
+        progress=progress,
+        on_batch=on_batch,
+    )
+    stats = source.stats
+    stats.total_s = time.perf_counter() - t
+    stats.frames = source.num_frames
+    if device.type == "cuda":
+        stats.peak_gpu_bytes = int(torch.cuda.max_memory_allocated(device))
+    return vqff, stats
+
+
+def _checkpoint_safe_globals() -> list:
+    """numpy scalar types that nerfstudio checkpoints hold (step counters, scheduler state).
+
+    torch >= 2.6 loads with ``weights_only=True`` by default, which nerfstudio 1.1.5's ``eval_load_checkpoint`` does
+    not override; allowlisting these keeps the safe unpickler instead of turning it off.
+    """
+    import importlib
+
+    try:  # numpy >= 2 (the GPU machine)
+        multiarray = importlib.import_module("numpy._core.multiarray")
+    except ImportError:  # numpy 1.x
+        multiarray = importlib.import_module("numpy.core.multiarray")
+    types = [multiarray.scalar, np.dtype]
+    types += [type(np.dtype(t)) for t in (np.float64, np.float32, np.int64, np.int32, np.bool_)]
+    return types
+
+
+def load_pipeline(load_config: Path, eval_num_rays_per_chunk: int | None = None):
+    """``eval_setup`` in inference mode; returns (pipeline, checkpoint path, step)."""
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    load_config = Path(load_config)
+    if not load_config.is_file():
+        raise FileNotFoundError(f"run config not found: {load_config} (pass outputs/<scene>/<method>/<time>/config.yml)")
+    with torch.serialization.safe_globals(_checkpoint_safe_globals()):
+        _, pipeline, checkpoint, step = eval_setup(
+            load_config, eval_num_rays_per_chunk=eval_num_rays_per_chunk, test_mode="inference"
+        )
+    return pipeline, checkpoint, step
+
+
+def export(config: ExportConfig, progress: bool = True) -> tuple[VQFeatureField, ExportStats]:
+    """Loads the run with ``eval_setup`` and exports it."""
+    pipeline, checkpoint, step = load_pipeline(config.load_config, config.eval_num_rays_per_chunk)
+    return export_pipeline(pipeline, config, progress=progress, job={"checkpoint": str(checkpoint), "step": step})
