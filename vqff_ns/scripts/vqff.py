@@ -16,6 +16,8 @@ import tyro
 from rich.console import Console
 from rich.table import Table
 
+from vqff_ns.eqa.cli import EQABatch, SelectFrames
+
 CONSOLE = Console(width=120)
 
 
@@ -364,6 +366,8 @@ Commands = Union[
     Annotated[Query, tyro.conf.subcommand("query")],
     Annotated[Export, tyro.conf.subcommand("export")],
     Annotated[Info, tyro.conf.subcommand("info")],
+    Annotated[SelectFrames, tyro.conf.subcommand("select-frames")],
+    Annotated[EQABatch, tyro.conf.subcommand("eqa-batch")],
     Annotated[Synth, tyro.conf.subcommand("synth")],
     Annotated[Demo, tyro.conf.subcommand("demo")],
 ]
