@@ -41,9 +41,13 @@ from vqff_ns.synthetic import SyntheticScene, SyntheticSceneConfig
 _NOISE_512 = 0.4 / 512**0.5
 PRESETS = {
     # Laptop run.
-    "small": dict(num_frames=48, image_height=120, image_width=160, num_scales=8, feature_dim=512, noise_std=_NOISE_512),
+    "small": dict(
+        num_frames=48, image_height=120, image_width=160, num_scales=8, feature_dim=512, noise_std=_NOISE_512
+    ),
     # The paper's LERF setting: 30 scales of 512-d CLIP; 300 frames.
-    "large": dict(num_frames=300, image_height=120, image_width=160, num_scales=30, feature_dim=512, noise_std=_NOISE_512),
+    "large": dict(
+        num_frames=300, image_height=120, image_width=160, num_scales=30, feature_dim=512, noise_std=_NOISE_512
+    ),
 }
 
 
@@ -58,9 +62,13 @@ class StreamedScene:
     def __init__(self, scene: SyntheticScene, device: str, sampled: set[int], threshold: float) -> None:
         self.scene, self.device, self.sampled, self.threshold = scene, device, sampled, threshold
         e = torch.from_numpy(scene.embeddings).float().to(device)
-        self.queries = [(k, e[k], torch.cat([e[:k], e[k + 1 :]])) for k in range(2, len(scene.instance_names))]
+        generic = torch.from_numpy(generic_negatives(scene)).to(device)
+        self.queries = []
+        for k in range(2, len(scene.instance_names)):
+            self.queries.append(("scene", k, e[k], torch.cat([e[:k], e[k + 1 :]])))
+            self.queries.append(("generic", k, e[k], generic))
         self.dense_seconds = 0.0
-        self.dense_ious: list[float] = []
+        self.dense_ious: dict[str, list[float]] = {"scene": [], "generic": []}
         self.originals: dict[int, np.ndarray] = {}  # sampled frames only, float16
         self.generate_seconds = 0.0
 
@@ -73,7 +81,7 @@ class StreamedScene:
         x = torch.from_numpy(feats).to(self.device)
         m, h, w, d = x.shape
         flat = x.reshape(-1, d)
-        for k, pos, neg in self.queries:
+        for protocol, k, pos, neg in self.queries:
             sync(self.device)
             t = time.perf_counter()
             rel = relevancy(flat, pos, neg).reshape(m, h * w)
@@ -83,7 +91,7 @@ class StreamedScene:
             self.dense_seconds += time.perf_counter() - t
             gt = ids == k
             if gt.sum() >= 20:
-                self.dense_ious.append(mask_iou(mask, gt))
+                self.dense_ious[protocol].append(mask_iou(mask, gt))
         if i in self.sampled:
             self.originals[i] = feats.astype(np.float16)
         return FrameInput(self.scene.frame_names[i], frame.image, {"clip": x}, self.scene.camera_to_world(i))
@@ -105,16 +113,26 @@ def fidelity(vqff: VQFeatureField, originals: dict[int, np.ndarray]) -> dict[str
     return {"vqff": ours, "reference_spherical_mean": reference}
 
 
-def vqff_ious(vqff: VQFeatureField, scene: SyntheticScene, threshold: float) -> float:
+def generic_negatives(scene: SyntheticScene, count: int = 4) -> np.ndarray:
+    """Stand-ins for LERF's canonical phrases: fixed random unit vectors unrelated to the scene."""
+    rng = np.random.default_rng(1234)
+    neg = rng.normal(size=(count, scene.embeddings.shape[1])).astype(np.float32)
+    return neg / np.linalg.norm(neg, axis=1, keepdims=True)
+
+
+def vqff_ious(vqff: VQFeatureField, scene: SyntheticScene, threshold: float) -> dict[str, float]:
+    """Mean IoU over (object, frame with the object) for two negative sets: every other instance of the scene,
+    and generic negatives (as LERF's canonical phrases)."""
     engine = QueryEngine(vqff)
-    ious = []
+    ious: dict[str, list[float]] = {"scene": [], "generic": []}
     for k in range(2, len(scene.instance_names)):
-        result = engine.query(scene.embeddings[k], np.delete(scene.embeddings, k, axis=0), threshold=threshold)
-        for i in range(vqff.num_frames):
-            gt = scene.instance_ids_at_feature_resolution(i) == k
-            if gt.sum() >= 20:
-                ious.append(mask_iou(result.mask(i), gt))
-    return statistics.fmean(ious)
+        for protocol, neg in (("scene", np.delete(scene.embeddings, k, axis=0)), ("generic", generic_negatives(scene))):
+            result = engine.query(scene.embeddings[k], neg, threshold=threshold)
+            for i in range(vqff.num_frames):
+                gt = scene.instance_ids_at_feature_resolution(i) == k
+                if gt.sum() >= 20:
+                    ious[protocol].append(mask_iou(result.mask(i), gt))
+    return {p: statistics.fmean(v) for p, v in ious.items()}
 
 
 def query_timings(vqff: VQFeatureField, scene: SyntheticScene, device: str, repeats: int) -> dict[str, float]:
@@ -154,8 +172,13 @@ def run_one(scene: SyntheticScene, config: QuantizerConfig, out: Path, args, sam
         torch.cuda.reset_peak_memory_stats()
     t = time.perf_counter()
     vqff = quantize_frames(
-        stream, scene.num_frames, {"clip": FeatureSetInfo([float(s) for s in scene.scales])}, config, out,
-        progress=not args.quiet, on_batch=on_batch,
+        stream,
+        scene.num_frames,
+        {"clip": FeatureSetInfo([float(s) for s in scene.scales])},
+        config,
+        out,
+        progress=not args.quiet,
+        on_batch=on_batch,
     )
     total = time.perf_counter() - t
     stages["source"] = stages.get("source", 0.0) - stream.generate_seconds - stream.dense_seconds
@@ -201,12 +224,19 @@ def main() -> None:
     }
 
     sp_config = QuantizerConfig(
-        superpixels=SuperpixelConfig(args.n_superpixels), alpha=args.alpha, batch_size=args.batch_size, device=args.device
+        superpixels=SuperpixelConfig(args.n_superpixels),
+        alpha=args.alpha,
+        batch_size=args.batch_size,
+        device=args.device,
     )
     vqff, stream, timing = run_one(scene, sp_config, args.workdir / f"core_{args.preset}.vqff", args, sampled)
     report["quantize"] = {**timing, "seconds_per_frame": timing["total_s"] / n}
     report["fidelity"] = {"superpixel": fidelity(vqff, stream.originals)}
-    report["iou"] = {"vqff_superpixel": vqff_ious(vqff, scene, args.threshold), "uncompressed": statistics.fmean(stream.dense_ious)}
+    report["iou"] = {
+        "vqff_superpixel": vqff_ious(vqff, scene, args.threshold),
+        "uncompressed": {p: statistics.fmean(v) for p, v in stream.dense_ious.items()},
+    }
+    # Seconds for one query over all frames on the uncompressed maps (relevancy + best scale + mask), compute only.
     report["dense_query_all_frames_s"] = {args.device: stream.dense_seconds / len(stream.queries)}
     mem = vqff.memory_report()
     fs = mem["feature_sets"]["clip"]
@@ -229,7 +259,9 @@ def main() -> None:
         patch_config = QuantizerConfig(
             local_quantizer="patch", patch_size=patch, alpha=args.alpha, batch_size=args.batch_size, device=args.device
         )
-        pvqff, pstream, ptiming = run_one(scene, patch_config, args.workdir / f"core_{args.preset}_patch.vqff", args, sampled)
+        pvqff, pstream, ptiming = run_one(
+            scene, patch_config, args.workdir / f"core_{args.preset}_patch.vqff", args, sampled
+        )
         report["fidelity"]["patch"] = fidelity(pvqff, pstream.originals)
         report["iou"]["vqff_patch"] = vqff_ious(pvqff, scene, args.threshold)
         report["patch_vs_superpixel"] = {

@@ -20,8 +20,19 @@ def quantized(synthetic_dir, tmp_path_factory):
     scene_dir, scene = synthetic_dir
     out = tmp_path_factory.mktemp("cli") / "scene.vqff"
     code = cli(
-        "quantize", "--images-dir", scene_dir / "images", "--features-dir", scene_dir / "features", "--output", out,
-        "--quantization.n-superpixels", 256, "--quantization.batch-size", 6, "--scales", *scene.scales.tolist(),
+        "quantize",
+        "--images-dir",
+        scene_dir / "images",
+        "--features-dir",
+        scene_dir / "features",
+        "--output",
+        out,
+        "--quantization.n-superpixels",
+        256,
+        "--quantization.batch-size",
+        6,
+        "--scales",
+        *scene.scales.tolist(),
     )
     assert code == 0
     return out, scene_dir, scene
@@ -40,7 +51,20 @@ def test_quantize_info_query_by_embedding(quantized, tmp_path, capsys):
     np.save(tmp_path / "q.npy", scene.embeddings[k])
     np.save(tmp_path / "neg.npy", np.delete(scene.embeddings, k, axis=0))
     qdir = tmp_path / "q"
-    assert cli("query", "--vqff", out, "--embedding", tmp_path / "q.npy", "--negatives", tmp_path / "neg.npy", "--output-dir", qdir) == 0
+    assert (
+        cli(
+            "query",
+            "--vqff",
+            out,
+            "--embedding",
+            tmp_path / "q.npy",
+            "--negatives",
+            tmp_path / "neg.npy",
+            "--output-dir",
+            qdir,
+        )
+        == 0
+    )
     summary = json.loads((qdir / "summary.json").read_text())
     assert [f["name"] for f in summary["frames"]] == scene.frame_names
     ious = []
@@ -86,14 +110,31 @@ def test_quantize_mismatched_names(synthetic_dir, tmp_path, capsys):
     feats = tmp_path / "features"
     shutil.copytree(scene_dir / "features", feats)
     next(feats.iterdir()).rename(feats / "stray.npy")
-    assert cli("quantize", "--images-dir", scene_dir / "images", "--features-dir", feats, "--output", tmp_path / "x.vqff") == 2
+    assert (
+        cli("quantize", "--images-dir", scene_dir / "images", "--features-dir", feats, "--output", tmp_path / "x.vqff")
+        == 2
+    )
     message = capsys.readouterr().out
     assert "do not match" in message and "stray.npy" in message
     assert not (tmp_path / "x.vqff").exists()
 
 
 def test_synth_command(tmp_path):
-    assert cli("synth", "--output-dir", tmp_path / "s", "--num-frames", 3, "--height", 32, "--width", 40, "--no-write-features") == 0
+    assert (
+        cli(
+            "synth",
+            "--output-dir",
+            tmp_path / "s",
+            "--num-frames",
+            3,
+            "--height",
+            32,
+            "--width",
+            40,
+            "--no-write-features",
+        )
+        == 0
+    )
     assert len(list((tmp_path / "s" / "images").glob("*.png"))) == 3
     assert json.loads((tmp_path / "s" / "transforms.json").read_text())["w"] == 40
 
@@ -101,17 +142,32 @@ def test_synth_command(tmp_path):
 def test_demo_finds_the_prompted_object_through_the_text_encoder(tmp_path):
     from vqff_ns.synthetic.demo import run_demo
 
-    report = run_demo(tmp_path / "demo", num_frames=8, n_superpixels=512, image_size=(72, 96), num_scales=3, progress=False)
+    report = run_demo(
+        tmp_path / "demo", num_frames=8, n_superpixels=512, image_size=(72, 96), num_scales=3, progress=False
+    )
     assert report["encoder"]["model_name"] == "vqff-tiny-clip"
     assert report["mean_iou_vqff"] > 0.5
     assert report["mean_cosine_decoded"] > 0.85
     assert (tmp_path / "demo" / "query" / "summary.json").exists()
     # The file records the encoder, so --prompt works on it from the CLI.
-    assert cli("query", "--vqff", tmp_path / "demo" / "scene.vqff", "--prompt", report["prompt"], "--output-dir", tmp_path / "q", "--threshold", 0.85) == 0
+    assert (
+        cli(
+            "query",
+            "--vqff",
+            tmp_path / "demo" / "scene.vqff",
+            "--prompt",
+            report["prompt"],
+            "--output-dir",
+            tmp_path / "q",
+            "--threshold",
+            0.85,
+        )
+        == 0
+    )
 
 
 def test_console_script_is_installed():
-    exe = shutil.which("ns-vqff") or str((__import__("pathlib").Path(sys.executable).parent / "ns-vqff"))
+    exe = shutil.which("ns-vqff") or str(__import__("pathlib").Path(sys.executable).parent / "ns-vqff")
     proc = subprocess.run([exe, "--help"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0
     for sub in ("quantize", "query", "info", "synth", "demo"):

@@ -16,7 +16,9 @@ def nerfacto_run(synthetic_dir, offline_torch_home, tmp_path_factory):
 
 def export_config(load_config, out, **kwargs):
     quantizer = QuantizerConfig(superpixels=SuperpixelConfig(64), batch_size=5)
-    return ExportConfig(load_config=load_config, output=out, output_name="rgb", downscale=4, quantizer=quantizer, **kwargs)
+    return ExportConfig(
+        load_config=load_config, output=out, output_name="rgb", downscale=4, quantizer=quantizer, **kwargs
+    )
 
 
 def test_generic_model_export_by_output_name(nerfacto_run, tmp_path):

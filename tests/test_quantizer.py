@@ -63,7 +63,9 @@ def test_patch_baseline_runs_at_equal_codebook_size(synthetic_dir, tmp_path):
     mean_segments = float((sp.superpixel_counts > 0).sum(axis=1).mean())
     patch_size = patch_size_for_segments(*sp.image_size, int(mean_segments))
     patch, _ = quantize_scene(
-        scene_dir, tmp_path / "patch.vqff", QuantizerConfig(batch_size=4, local_quantizer="patch", patch_size=patch_size)
+        scene_dir,
+        tmp_path / "patch.vqff",
+        QuantizerConfig(batch_size=4, local_quantizer="patch", patch_size=patch_size),
     )
     ratio = patch.default_set.codebook_size / sp.default_set.codebook_size
     assert 0.7 < ratio < 1.4
@@ -94,7 +96,9 @@ def test_resume_gives_the_same_file(synthetic_dir, tmp_path):
     assert not out.exists()  # no partial output file
     assert (tmp_path / "resumed.vqff.parts" / "batch_00001.safetensors").exists()
     calls.clear()
-    quantize_frames(lambda i: (calls.append(i), source.frame(i))[1], len(source), info, CONFIG, out, progress=False, resume=True)
+    quantize_frames(
+        lambda i: (calls.append(i), source.frame(i))[1], len(source), info, CONFIG, out, progress=False, resume=True
+    )
     assert min(calls) == 8  # finished batches 0 and 1 were not recomputed
     assert out.read_bytes() == full_path.read_bytes()
     assert not (tmp_path / "resumed.vqff.parts").exists()

@@ -21,7 +21,11 @@ def lerf_reference(embed, positive, negatives):
 def test_relevancy_matches_lerf_formula():
     g = torch.Generator().manual_seed(0)
     unit = lambda x: x / x.norm(dim=-1, keepdim=True)  # noqa: E731
-    embed, pos, negs = unit(torch.randn(50, 8, generator=g)), unit(torch.randn(8, generator=g)), unit(torch.randn(4, 8, generator=g))
+    embed, pos, negs = (
+        unit(torch.randn(50, 8, generator=g)),
+        unit(torch.randn(8, generator=g)),
+        unit(torch.randn(4, 8, generator=g)),
+    )
     torch.testing.assert_close(relevancy(embed, pos, negs), lerf_reference(embed, pos, negs))
     assert relevancy(pos[None], pos, negs).item() > 0.5
 
@@ -44,7 +48,13 @@ def test_engine_matches_pixel_brute_force(small_vqff, blocky_frame):
         # Brute force on the decoded maps, pixel by pixel.
         maps = np.stack([vqff.decode(i, m) for m in range(2)])
         best, best_max, rel = dense_query(maps, positive, negatives)
-        np.testing.assert_allclose(dense[i], relevancy(torch.from_numpy(maps.reshape(-1, 16)), torch.from_numpy(positive), torch.from_numpy(negatives)).reshape(2, 48, 64).numpy(), atol=1e-5)
+        np.testing.assert_allclose(
+            dense[i],
+            relevancy(torch.from_numpy(maps.reshape(-1, 16)), torch.from_numpy(positive), torch.from_numpy(negatives))
+            .reshape(2, 48, 64)
+            .numpy(),
+            atol=1e-5,
+        )
         assert result.best_scale[i] == best
         assert result.max_relevancy[i] == pytest.approx(best_max, abs=1e-5)
         np.testing.assert_allclose(result.relevancy_map(i), rel, atol=1e-5)

@@ -121,13 +121,28 @@ def test_mismatched_names_and_shapes(small_vqff, tmp_path):
         VQFeatureField.load(bad)
     fs = vqff.default_set
     with pytest.raises(VQFFFormatError, match="tables must be"):
-        VQFeatureField(vqff.labels, vqff.superpixel_counts, {"x": FeatureSet("x", fs.codebook, fs.scale_offsets, fs.tables[:3], fs.scales)}, vqff.frame_names)
+        VQFeatureField(
+            vqff.labels,
+            vqff.superpixel_counts,
+            {"x": FeatureSet("x", fs.codebook, fs.scale_offsets, fs.tables[:3], fs.scales)},
+            vqff.frame_names,
+        )
     with pytest.raises(VQFFFormatError, match="points past"):
         tables = fs.tables.copy()
         tables[0, 0, 0] = fs.scale_codebook_sizes()[0]
-        VQFeatureField(vqff.labels, vqff.superpixel_counts, {"x": FeatureSet("x", fs.codebook, fs.scale_offsets, tables, fs.scales)}, vqff.frame_names)
+        VQFeatureField(
+            vqff.labels,
+            vqff.superpixel_counts,
+            {"x": FeatureSet("x", fs.codebook, fs.scale_offsets, tables, fs.scales)},
+            vqff.frame_names,
+        )
     with pytest.raises(VQFFFormatError, match="scale values"):
-        VQFeatureField(vqff.labels, vqff.superpixel_counts, {"x": FeatureSet("x", fs.codebook, fs.scale_offsets, fs.tables, [0.0])}, vqff.frame_names)
+        VQFeatureField(
+            vqff.labels,
+            vqff.superpixel_counts,
+            {"x": FeatureSet("x", fs.codebook, fs.scale_offsets, fs.tables, [0.0])},
+            vqff.frame_names,
+        )
 
 
 def test_lookup_errors(small_vqff):

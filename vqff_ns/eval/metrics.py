@@ -21,7 +21,7 @@ def mask_iou(pred: Bool[ndarray, "H W"], gt: Bool[ndarray, "H W"]) -> float:
     return float(np.logical_and(pred, gt).sum() / union)
 
 
-def cosine_similarity_maps(a: Float[ndarray, "... D"], b: Float[ndarray, "... D"]) -> Float[ndarray, "..."]:
+def cosine_similarity_maps(a: Float[ndarray, "... D"], b: Float[ndarray, "... D"]) -> Float[ndarray, ...]:
     """Per-pixel cosine similarity of two feature maps."""
     ta = normalize(torch.as_tensor(np.asarray(a, dtype=np.float32)))
     tb = normalize(torch.as_tensor(np.asarray(b, dtype=np.float32)))
@@ -40,7 +40,9 @@ def dense_query(
     """
     m, h, w, d = features.shape
     flat = torch.as_tensor(np.asarray(features, dtype=np.float32)).reshape(m * h * w, d)
-    rel = relevancy(flat, torch.as_tensor(positive, dtype=torch.float32), torch.as_tensor(negatives, dtype=torch.float32))
+    rel = relevancy(
+        flat, torch.as_tensor(positive, dtype=torch.float32), torch.as_tensor(negatives, dtype=torch.float32)
+    )
     rel = rel.reshape(m, h, w)
     per_scale = rel.reshape(m, -1).amax(dim=1)
     best = int(per_scale.argmax())

@@ -124,7 +124,9 @@ class FieldFrameSource:
                 cy=torch.cat([c.cy for c in cameras]),
                 width=torch.cat([c.width for c in cameras]),
                 height=torch.cat([c.height for c in cameras]),
-                distortion_params=None if cameras[0].distortion_params is None else torch.cat([c.distortion_params for c in cameras]),
+                distortion_params=None
+                if cameras[0].distortion_params is None
+                else torch.cat([c.distortion_params for c in cameras]),
                 camera_type=torch.cat([c.camera_type for c in cameras]),
             )
         # A copy: rescaling must not touch the datamanager's cameras.
@@ -239,8 +241,14 @@ def export_pipeline(pipeline, config: ExportConfig, progress: bool = True, job: 
             "downscale": config.downscale,
             "image_files": [str(p) for p in source.image_paths],
         },
-        job={**(job or {}), "frames": source.frame_names, "downscale": config.downscale, "split": config.split,
-             "output_name": config.output_name, "superpixel_image": config.superpixel_image},
+        job={
+            **(job or {}),
+            "frames": source.frame_names,
+            "downscale": config.downscale,
+            "split": config.split,
+            "output_name": config.output_name,
+            "superpixel_image": config.superpixel_image,
+        },
         resume=config.resume,
         progress=progress,
         on_batch=on_batch,
@@ -276,7 +284,9 @@ def load_pipeline(load_config: Path, eval_num_rays_per_chunk: int | None = None)
 
     load_config = Path(load_config)
     if not load_config.is_file():
-        raise FileNotFoundError(f"run config not found: {load_config} (pass outputs/<scene>/<method>/<time>/config.yml)")
+        raise FileNotFoundError(
+            f"run config not found: {load_config} (pass outputs/<scene>/<method>/<time>/config.yml)"
+        )
     with torch.serialization.safe_globals(_checkpoint_safe_globals()):
         _, pipeline, checkpoint, step = eval_setup(
             load_config, eval_num_rays_per_chunk=eval_num_rays_per_chunk, test_mode="inference"

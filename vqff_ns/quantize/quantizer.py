@@ -135,7 +135,9 @@ def quantize_batch(frames: Sequence[FrameInput], config: QuantizerConfig) -> Qua
             raise ValueError(f"frame {f.name!r} has feature sets {list(f.features)}, expected {set_names}")
         for name, feat in f.features.items():
             if feat.ndim != 4:
-                raise ValueError(f"frame {f.name!r}, set {name!r}: features must be [M, H, W, D], got {tuple(feat.shape)}")
+                raise ValueError(
+                    f"frame {f.name!r}, set {name!r}: features must be [M, H, W, D], got {tuple(feat.shape)}"
+                )
             if size is None:
                 size = tuple(feat.shape[1:3])
             elif tuple(feat.shape[1:3]) != size:
@@ -161,7 +163,7 @@ def quantize_batch(frames: Sequence[FrameInput], config: QuantizerConfig) -> Qua
     for name in set_names:
         t = time.perf_counter()
         local = []
-        for f, (lab, s) in zip(frames, partitions):
+        for f, (lab, s) in zip(frames, partitions, strict=False):
             feats = f.features[name].to(device)
             local.append(local_quantize(feats, torch.from_numpy(lab).to(device), s))  # [M, S_i, D]
         pooled = torch.cat(local, dim=1)  # [M, n, D]
@@ -245,7 +247,7 @@ def assemble(
         codebook = np.concatenate([np.concatenate([b.codebooks[name][si] for b in batches]) for si in range(m)])
         tables = np.zeros((n, m, s_max), dtype=smallest_uint_dtype(max(0, per_scale - 1)))
         row = 0
-        for b, offset in zip(batches, block_offsets[:-1]):
+        for b, offset in zip(batches, block_offsets[:-1], strict=False):
             t = b.tables[name]
             tables[row : row + t.shape[0], :, : t.shape[2]] = t.astype(np.int64) + int(offset)
             row += t.shape[0]
@@ -361,14 +363,32 @@ def quantize_frames(
     if num_frames < 1:
         raise ValueError("no frames to quantize")
     job = job or {}
-    job = {**job, "num_frames": num_frames, "quantizer": config.to_dict(), "sets": {k: asdict(v) for k, v in sets.items()}}
+    job = {
+        **job,
+        "num_frames": num_frames,
+        "quantizer": config.to_dict(),
+        "sets": {k: asdict(v) for k, v in sets.items()},
+    }
     writer = VQFFWriter(output, job, resume=resume)
     b = config.batch_size
     num_batches = -(-num_frames // b)
     done = writer.completed() if resume else set()
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
-    columns = (TextColumn("[bold]quantize"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn())
+    columns = (
+        TextColumn("[bold]quantize"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+    )
     with Progress(*columns, disable=not progress, transient=False) as bar:
         task = bar.add_task("frames", total=num_frames, completed=sum(min(b, num_frames - i * b) for i in done))
         for index in range(num_batches):

@@ -19,7 +19,7 @@ if TYPE_CHECKING:
     from vqff_ns.vqff import VQFeatureField
 
 
-def load_embedding_file(path: Path, dim: int, what: str) -> Float[ndarray, "..."]:
+def load_embedding_file(path: Path, dim: int, what: str) -> Float[ndarray, ...]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{what} file not found: {path}")
@@ -108,7 +108,7 @@ def write_query_outputs(
     t1 = time.perf_counter()
     if overlays:
         (output_dir / "overlays").mkdir(exist_ok=True)
-        for i, (name, path) in enumerate(zip(result.frame_names, _frame_images(vqff, images_dir))):
+        for i, (name, path) in enumerate(zip(result.frame_names, _frame_images(vqff, images_dir), strict=False)):
             image = None if path is None else resize_image(load_image(path), vqff.image_size)
             overlay = heatmap_overlay(result.relevancy_map(i), image, result.threshold)
             write_atomic(output_dir / "overlays" / f"{name}.png", png_bytes(overlay))

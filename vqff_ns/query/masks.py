@@ -68,7 +68,9 @@ def superpixel_relevancy(
     frames: Sequence[int] | None = None,
 ) -> Float[ndarray, "n M S"]:
     """Relevancy of every superpixel of the given frames at every scale (numpy, float32)."""
-    scores = relevancy(torch.from_numpy(feature_set.codebook.astype(np.float32)), _as_tensor(positive), _as_tensor(negatives))
+    scores = relevancy(
+        torch.from_numpy(feature_set.codebook.astype(np.float32)), _as_tensor(positive), _as_tensor(negatives)
+    )
     codes = feature_set.global_codes(slice(None) if frames is None else list(frames))
     return scores.numpy()[codes]
 

@@ -41,9 +41,7 @@ def relevancy(
     if negatives.ndim == 1:
         negatives = negatives[None]
     if negatives.ndim != 2 or negatives.shape[0] == 0 or negatives.shape[1] != embeddings.shape[1]:
-        raise ValueError(
-            f"negatives must be [Q >= 1, D={embeddings.shape[1]}], got {tuple(negatives.shape)}"
-        )
+        raise ValueError(f"negatives must be [Q >= 1, D={embeddings.shape[1]}], got {tuple(negatives.shape)}")
     e = normalize(embeddings.float())
     pos = e @ normalize(positive.float().to(e.device))
     neg = e @ normalize(negatives.float().to(e.device)).T

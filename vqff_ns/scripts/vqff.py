@@ -10,7 +10,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Optional, Union
+from typing import Annotated, Union
 
 import tyro
 from rich.console import Console
@@ -25,14 +25,14 @@ CONSOLE = Console(width=120)
 class EncoderArgs:
     """The open_clip model whose embedding space the features live in (lets `query --prompt` embed text)."""
 
-    clip_model: Optional[str] = None
+    clip_model: str | None = None
     """open_clip model name, e.g. ViT-B-16; None when the features come from no CLIP model."""
-    clip_pretrained: Optional[str] = None
+    clip_pretrained: str | None = None
     """open_clip pretrained tag (e.g. laion2b_s34b_b88k) or path to a local checkpoint; None = random init."""
-    clip_model_config: Optional[Path] = None
+    clip_model_config: Path | None = None
     """JSON model config to register for a custom architecture."""
 
-    def spec(self, device: str = "cpu") -> Optional[dict]:
+    def spec(self, device: str = "cpu") -> dict | None:
         if self.clip_model is None:
             return None
         from vqff_ns.encoders.openclip import OpenCLIPEncoderConfig
@@ -93,7 +93,7 @@ class Quantize:
     """Folder of <image stem>.npy feature maps."""
     output: Path
     """Output .vqff file."""
-    scales: Optional[list[float]] = None
+    scales: list[float] | None = None
     """Scale value of each of the M maps (default 0..M-1)."""
     set_name: str = "features"
     """Name of the feature set in the file."""
@@ -112,7 +112,9 @@ class Quantize:
             raise ValueError(f"--scales has {len(scales)} values but the feature maps have {source.num_scales} scales")
         spec = self.encoder.spec()
         if spec is not None and spec.get("dim") not in (None, source.dim):
-            raise ValueError(f"encoder {self.encoder.clip_model} gives {spec['dim']}-d embeddings; features are {source.dim}-d")
+            raise ValueError(
+                f"encoder {self.encoder.clip_model} gives {spec['dim']}-d embeddings; features are {source.dim}-d"
+            )
         t = time.perf_counter()
         vqff = quantize_frames(
             source.frame,
@@ -120,7 +122,10 @@ class Quantize:
             {self.set_name: FeatureSetInfo(scales=scales, encoder=spec)},
             self.quantization.config(),
             self.output,
-            metadata={"images_dir": str(Path(self.images_dir).resolve()), "image_files": [p.name for p in source.images]},
+            metadata={
+                "images_dir": str(Path(self.images_dir).resolve()),
+                "image_files": [p.name for p in source.images],
+            },
             job={"images": [p.name for p in source.images], "features_dir": str(Path(self.features_dir).resolve())},
             resume=self.resume,
         )
@@ -136,19 +141,19 @@ class Query:
     """The .vqff file."""
     output_dir: Path
     """Where masks (<frame name>.png), overlays/ and summary.json go."""
-    prompt: Optional[str] = None
+    prompt: str | None = None
     """Text query (needs the file's encoder); give this or --embedding."""
-    embedding: Optional[Path] = None
+    embedding: Path | None = None
     """A .npy query embedding [D] instead of a prompt."""
-    negatives: Optional[Path] = None
+    negatives: Path | None = None
     """A .npy [Q, D] of negative embeddings (default: LERF's canonical phrases through the file's encoder)."""
     threshold: float = 0.5
     """Mask = relevancy > threshold."""
-    feature_set: Optional[str] = None
+    feature_set: str | None = None
     """Feature set to query (default: the first)."""
     overlays: bool = True
     """Also write relevancy heat-map overlays."""
-    images_dir: Optional[Path] = None
+    images_dir: Path | None = None
     """RGB frames for overlays (default: the folder recorded in the file, if any)."""
     device: str = "cpu"
     """Device for scoring."""
@@ -187,11 +192,11 @@ class Export:
     """Views to export: 'train', 'eval' or 'all'."""
     downscale: float = 4.0
     """Render at 1/downscale of the dataset resolution."""
-    scales: Optional[list[float]] = None
+    scales: list[float] | None = None
     """CLIP scales to render (default: the model's)."""
-    feature_sets: Optional[list[str]] = None
+    feature_sets: list[str] | None = None
     """Feature sets to export (default: all the model offers)."""
-    output_name: Optional[str] = None
+    output_name: str | None = None
     """For other nerfstudio models: the output holding the feature map."""
     superpixel_image: str = "rendered"
     """Superpixels on the 'rendered' RGB or the 'dataset' image."""
@@ -219,7 +224,9 @@ class Export:
             resume=self.resume,
         )
         vqff, stats = export(config)
-        table = Table(title=f"export: {stats.frames} frames in {stats.total_s:.1f} s ({stats.total_s / stats.frames:.3f} s/frame)")
+        table = Table(
+            title=f"export: {stats.frames} frames in {stats.total_s:.1f} s ({stats.total_s / stats.frames:.3f} s/frame)"
+        )
         table.add_column("stage")
         table.add_column("s total")
         table.add_column("s/frame")
@@ -284,7 +291,9 @@ class Synth:
         )
         scene = SyntheticScene(config)
         scene.write(self.output_dir, write_features=self.write_features)
-        CONSOLE.print(f"[green]wrote[/green] synthetic scene ({scene.num_frames} frames, objects {scene.object_names}) to {self.output_dir}")
+        CONSOLE.print(
+            f"[green]wrote[/green] synthetic scene ({scene.num_frames} frames, objects {scene.object_names}) to {self.output_dir}"
+        )
 
 
 @dataclass
@@ -293,15 +302,15 @@ class Demo:
 
     output_dir: Path = Path("demo")
     """Where the scene, the .vqff file and the query outputs go."""
-    prompt: Optional[str] = None
+    prompt: str | None = None
     """Object to find (default: the scene's first object)."""
     num_frames: int = 24
     """Frames of the synthetic scene."""
     n_superpixels: int = 1024
     """Superpixels per frame (the paper's default; 256 is too coarse for the scene's small objects)."""
-    threshold: Optional[float] = None
+    threshold: float | None = None
     """Mask threshold; default 0.85 with random CLIP weights (everything is similar), 0.55 with pretrained."""
-    clip_pretrained: Optional[str] = None
+    clip_pretrained: str | None = None
     """open_clip pretrained tag or local checkpoint for a real text encoder (then --clip-model too)."""
     clip_model: str = "vqff-tiny-clip"
     """open_clip model name; the default is a tiny architecture that runs with random weights offline."""
@@ -322,7 +331,14 @@ class Demo:
             threshold=self.threshold,
         )
         table = Table(title=f"demo: '{report['prompt']}' on the synthetic scene")
-        for key in ("frames", "mean_iou_vqff", "mean_iou_uncompressed", "mean_cosine_decoded", "bytes_per_frame", "query_ms"):
+        for key in (
+            "frames",
+            "mean_iou_vqff",
+            "mean_iou_uncompressed",
+            "mean_cosine_decoded",
+            "bytes_per_frame",
+            "query_ms",
+        ):
             table.add_row(key, f"{report[key]:.4g}" if isinstance(report[key], float) else str(report[key]))
         CONSOLE.print(table)
         CONSOLE.print(f"masks and overlays in {report['query_dir']}")

@@ -43,10 +43,10 @@ def run_demo(
     from vqff_ns.data.precomputed import PrecomputedFeatures
     from vqff_ns.encoders import OpenCLIPEncoderConfig
     from vqff_ns.eval.metrics import cosine_similarity_maps, dense_query, mask_iou
-    from vqff_ns.query.io import write_query_outputs
-    from vqff_ns.query.masks import QueryEngine
     from vqff_ns.quantize.quantizer import FeatureSetInfo, QuantizerConfig, quantize_frames
     from vqff_ns.quantize.superpixels import SuperpixelConfig
+    from vqff_ns.query.io import write_query_outputs
+    from vqff_ns.query.masks import QueryEngine
     from vqff_ns.synthetic import SyntheticScene, SyntheticSceneConfig, load_ground_truth
     from vqff_ns.vqff import write_atomic
 
@@ -65,7 +65,7 @@ def run_demo(
     names = SyntheticScene(config).instance_names
     with torch.no_grad():
         text = encoder.encode_text(names).float().cpu().numpy()
-    scene = SyntheticScene(config, embeddings=dict(zip(names, text)))
+    scene = SyntheticScene(config, embeddings=dict(zip(names, text, strict=False)))
     prompt = prompt or scene.object_names[0]
     if prompt not in scene.object_names:
         raise ValueError(f"the synthetic scene has no object {prompt!r}; its objects are {scene.object_names}")
