@@ -59,8 +59,11 @@ def sync(device: str) -> None:
 class StreamedScene:
     """Frame source that also measures the uncompressed baseline while each frame's maps exist."""
 
-    def __init__(self, scene: SyntheticScene, device: str, sampled: set[int], threshold: float) -> None:
+    def __init__(
+        self, scene: SyntheticScene, device: str, sampled: set[int], threshold: float, feature_device: str = "cpu"
+    ) -> None:
         self.scene, self.device, self.sampled, self.threshold = scene, device, sampled, threshold
+        self.feature_device = feature_device
         e = torch.from_numpy(scene.embeddings).float().to(device)
         generic = torch.from_numpy(generic_negatives(scene)).to(device)
         self.queries = []
@@ -75,10 +78,10 @@ class StreamedScene:
     def __call__(self, i: int) -> FrameInput:
         t = time.perf_counter()
         frame = self.scene.render_frame(i)
-        feats = self.scene.features(i, frame)  # [M, H, W, D]
+        x = self.scene.features_tensor(i, frame, device=self.feature_device).to(self.device)  # [M, H, W, D]
         ids = self.scene.instance_ids_at_feature_resolution(i, frame)
+        sync(self.device)
         self.generate_seconds += time.perf_counter() - t
-        x = torch.from_numpy(feats).to(self.device)
         m, h, w, d = x.shape
         flat = x.reshape(-1, d)
         for protocol, k, pos, neg in self.queries:
@@ -93,7 +96,7 @@ class StreamedScene:
             if gt.sum() >= 20:
                 self.dense_ious[protocol].append(mask_iou(mask, gt))
         if i in self.sampled:
-            self.originals[i] = feats.astype(np.float16)
+            self.originals[i] = x.half().cpu().numpy()
         return FrameInput(self.scene.frame_names[i], frame.image, {"clip": x}, self.scene.camera_to_world(i))
 
 
@@ -161,7 +164,7 @@ def query_timings(vqff: VQFeatureField, scene: SyntheticScene, device: str, repe
 
 
 def run_one(scene: SyntheticScene, config: QuantizerConfig, out: Path, args, sampled: set[int]):
-    stream = StreamedScene(scene, args.device, sampled, args.threshold)
+    stream = StreamedScene(scene, args.device, sampled, args.threshold, args.feature_device)
     stages: dict[str, float] = {}
 
     def on_batch(_: int, batch) -> None:
@@ -193,6 +196,7 @@ def main() -> None:
     parser.add_argument("--num-frames", type=int, default=None, help="override the preset's frame count")
     parser.add_argument("--device", default="cpu", help="device for quantization and the dense baseline")
     parser.add_argument("--query-devices", nargs="+", default=["cpu"])
+    parser.add_argument("--feature-device", default="cpu", help="device that generates the synthetic maps")
     parser.add_argument("--n-superpixels", type=int, default=1024)
     parser.add_argument("--alpha", type=float, default=0.05)
     parser.add_argument("--batch-size", type=int, default=16)

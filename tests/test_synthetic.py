@@ -371,3 +371,33 @@ def test_write_without_features_and_missing_scene(tmp_path) -> None:
         gt.features(0)
     with pytest.raises(FileNotFoundError, match="scene.json"):
         load_ground_truth(tmp_path / "nowhere")
+
+
+def test_large_config_is_a_stream() -> None:
+    """300 frames, 30 scales, D=512: nothing is precomputed per frame, and any frame and scale comes alone."""
+    import time
+
+    config = SyntheticSceneConfig(
+        num_frames=300, image_height=120, image_width=160, num_scales=30, feature_dim=512, noise_std=0.02
+    )
+    start = time.perf_counter()
+    scene = SyntheticScene(config)
+    assert time.perf_counter() - start < 1.0
+    features = scene.features_at_scale(299, 0)
+    assert features.shape == (120, 160, 512) and features.dtype == np.float32
+    ids = scene.instance_ids_at_feature_resolution(299)
+    interior = _interior(ids, 2)
+    cosine = np.einsum("hwd,hwd->hw", features, scene.embeddings[ids])
+    # 1 / sqrt(1 + 512 * 0.02^2) = 0.91
+    assert np.median(cosine[interior]) > 0.88
+
+
+@pytest.mark.gpu
+def test_features_on_cuda_match_cpu():
+    import torch
+
+    scene = SyntheticScene(SyntheticSceneConfig(num_frames=2, num_scales=3))
+    cpu = scene.features(1)
+    gpu = scene.features_tensor(1, device="cuda").cpu().numpy()
+    np.testing.assert_allclose(gpu, cpu, atol=1e-4)
+    assert torch.cuda.is_available()

@@ -15,18 +15,22 @@ Nothing is precomputed per frame: ``render_frame(i)`` and ``features(i)`` work o
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import math
 import os
 import tempfile
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import IO, Literal
+from typing import IO, TYPE_CHECKING, Literal
 
 import numpy as np
 from jaxtyping import Bool, Float, UInt8
+
+if TYPE_CHECKING:
+    import torch  # imported lazily at run time: importing this module stays cheap
 
 __all__ = [
     "AVAILABLE_OBJECTS",
@@ -42,6 +46,9 @@ SCENE_FORMAT_VERSION = 1
 
 _MAX_NOISE_BANK_ROWS = 65536
 """Most rows of the per-scene bank of Gaussian noise vectors that feature noise is drawn from (see ``features``)."""
+
+_CHUNK_ELEMENTS = 2**18
+"""Feature values per step when mixing features (1 MB of float32), sized to stay in cache."""
 
 _EPS = 1e-6
 
@@ -96,6 +103,9 @@ class SyntheticSceneConfig:
     """Objects stand on a ring of this radius around the scene centre (jittered by the seed)."""
     supersampling: int = 2
     """Colour rays per pixel along each axis (anti-aliasing); ids and depth always come from the pixel centre."""
+    feature_threads: int = 1
+    """Torch intra-op threads while computing features (restored afterwards); 0 keeps torch's setting. The passes are
+    memory-bound, and on a shared CPU a multi-threaded pool stalls on every op (30x slower on a busy 2-core host)."""
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -339,7 +349,8 @@ class SyntheticScene:
         )
         self.feature_dim = self.embeddings.shape[1]
         self._objects = self._layout()
-        self._noise_bank = None  # torch [P, D], built on first use of features()
+        self._noise_bank: _NoiseBank | None = None
+        self._device_banks: dict[str, _NoiseBank] = {}
 
     # -- scene content --------------------------------------------------------------------------------------------
 
@@ -576,8 +587,8 @@ class SyntheticScene:
         noise Gaussian with std ``noise_std`` per component, fixed by (seed, frame, scale).
 
         Drawing M*h*w*D fresh normals costs seconds per large frame on CPU, so each map takes its noise vectors from a
-        per-scene bank of Gaussian rows, shuffled per (frame, scale) and picked without replacement: within one map the
-        noise is i.i.d.; maps share rows in different places (a row is reused only by maps with more than 65536 pixels).
+        per-scene bank of Gaussian rows, shuffled per (frame, scale) and picked without replacement: within one map of
+        up to 65536 pixels the noise is i.i.d.; other maps reuse the same rows at other pixels.
 
         Args:
             i: frame index.
@@ -587,13 +598,42 @@ class SyntheticScene:
         """
         return self._features(self._check_index(i), frame, range(self.config.num_scales), out)
 
+    def features_tensor(
+        self, i: int, frame: SyntheticFrame | None = None, device: str | torch.device = "cpu"
+    ) -> Float[torch.Tensor, "M h w D"]:
+        """``features(i)`` computed on ``device`` (e.g. 'cuda') and returned as a torch tensor there.
+
+        Same values as ``features`` up to float rounding; on a GPU a large frame takes milliseconds instead of ~0.7 s,
+        which is what lets benchmarks stream hundreds of 30-scale frames.
+        """
+        import torch
+
+        device = torch.device(device)
+        if device.type == "cpu":
+            return torch.from_numpy(self.features(i, frame))
+        return self._features_unthreaded(self._check_index(i), frame, range(self.config.num_scales), None, device)
+
     def features_at_scale(self, i: int, m: int, frame: SyntheticFrame | None = None) -> Float[np.ndarray, "h w D"]:
         """``features(i)[m]`` computed alone (1/M of the time and memory), for streaming one scale at a time."""
         if not 0 <= m < self.config.num_scales:
             raise IndexError(f"Scale index {m} is out of range for {self.config.num_scales} scales.")
         return self._features(self._check_index(i), frame, [m], None)[0]
 
-    def _features(self, i: int, frame: SyntheticFrame | None, scale_indices, out: np.ndarray | None) -> np.ndarray:
+    def _features(
+        self, i: int, frame: SyntheticFrame | None, scale_indices: Sequence[int], out: np.ndarray | None
+    ) -> Float[np.ndarray, "m h w D"]:
+        with _torch_threads(self.config.feature_threads):
+            return self._features_unthreaded(i, frame, scale_indices, out)
+
+    def _features_unthreaded(
+        self,
+        i: int,
+        frame: SyntheticFrame | None,
+        scale_indices: Sequence[int],
+        out: np.ndarray | None,
+        device: torch.device | None = None,
+    ) -> Float[np.ndarray, "m h w D"]:
+        """The maps on the CPU into ``out`` (numpy), or, with a non-CPU ``device``, as a torch tensor there."""
         import torch
 
         ids, depth = self._ids_and_depth(i, frame)
@@ -602,41 +642,56 @@ class SyntheticScene:
             raise ValueError(f"frame has ids {ids.shape} and depth {depth.shape}; expected {image_shape} for both.")
         h, w, d, n = self.feature_height, self.feature_width, self.feature_dim, self.feature_height * self.feature_width
         shape = (len(scale_indices), h, w, d)
-        if out is None:
-            out = np.empty(shape, dtype=np.float32)
+        if device is not None:
+            result = torch.empty((len(scale_indices), n, d), dtype=torch.float32, device=device)
+        elif out is None:
+            # torch's allocator, not numpy's: numpy asks for huge pages, whose synchronous compaction stalled a 1 GB
+            # allocation for seconds on a busy host.
+            out = torch.empty(shape, dtype=torch.float32).numpy()
         elif out.shape != shape or out.dtype != np.float32 or not (out.flags.c_contiguous and out.flags.writeable):
             raise ValueError(
                 f"out must be a writeable C-contiguous float32 array of shape {shape}, got {out.dtype} {out.shape}."
             )
-        result = torch.from_numpy(out).view(len(scale_indices), n, d)
-        coverage = torch.from_numpy(self._coverage(ids))
+        if device is None:
+            result = torch.from_numpy(out).view(len(scale_indices), n, d)
+        dev = result.device
+        coverage = torch.from_numpy(self._coverage(ids)).to(dev)
         focal = self.intrinsics()["fl_y"] / self.config.feature_downscale
         sigmas = self.scales * focal / float(np.median(depth))
-        embeddings = torch.from_numpy(self.embeddings)
-        bank = self._get_noise_bank()
+        embeddings = torch.from_numpy(self.embeddings).to(dev)
+        gram = embeddings @ embeddings.T
+        bank = self._get_noise_bank(dev)
         for j, m in enumerate(scale_indices):
             weights = coverage
             if sigmas[m] > 0:
-                weights = _gaussian_matrix(h, sigmas[m]) @ coverage @ _gaussian_matrix(w, sigmas[m]).T
+                weights = _gaussian_matrix(h, sigmas[m]).to(dev) @ coverage @ _gaussian_matrix(w, sigmas[m]).to(dev).T
             weights = weights.permute(1, 2, 0).reshape(n, self.num_instances)
+            # |weights E + noise|^2 from [n, K] terms: the [n, D] map is only written (gather, mix, scale).
+            norm_sq = ((weights @ gram) * weights).sum(dim=1)
             if bank is not None:
                 seed = int(np.random.SeedSequence([self.config.seed, 3, i, m]).generate_state(1)[0])
                 generator = torch.Generator().manual_seed(seed)
-                if n <= len(bank):
-                    rows = torch.randperm(len(bank), generator=generator)[:n]
+                if n <= len(bank.vectors):
+                    rows = torch.randperm(len(bank.vectors), generator=generator)[:n]
                 else:
-                    rows = torch.randint(len(bank), (n,), generator=generator)
-            # In place, whole maps: small per-chunk ops stall torch's thread pool when the CPU is shared.
-            if bank is None:
-                torch.matmul(weights, embeddings, out=result[j])
-            else:
-                torch.index_select(bank, 0, rows, out=result[j])
-                result[j].addmm_(weights, embeddings)
-            result[j].div_(torch.linalg.vector_norm(result[j], dim=1, keepdim=True).clamp_min_(1e-12))
-        return out
+                    rows = torch.randint(len(bank.vectors), (n,), generator=generator)
+                rows = rows.to(dev)
+                norm_sq += bank.sq_norms[rows] + 2 * (weights * bank.dot_embeddings[rows]).sum(dim=1)
+            inverse_norm = norm_sq.clamp_min_(1e-24).rsqrt_()[:, None]
+            # Blocks of about 1 MB stay in cache across the three steps: ~1.5x faster than whole-map passes.
+            chunk = max(64, _CHUNK_ELEMENTS // d)
+            for start in range(0, n, chunk):
+                block, part = result[j, start : start + chunk], slice(start, start + chunk)
+                if bank is None:
+                    torch.matmul(weights[part], embeddings, out=block)
+                else:
+                    torch.index_select(bank.vectors, 0, rows[part], out=block)
+                    block.addmm_(weights[part], embeddings)
+                block.mul_(inverse_norm[part])
+        return out if device is None else result.view(shape)
 
-    def _get_noise_bank(self):
-        """torch [P, D] Gaussian rows of std noise_std, P = min(h * w, 65536); None when noise_std == 0."""
+    def _get_noise_bank(self, device: torch.device | None = None) -> _NoiseBank | None:
+        """The scene's noise bank (P = min(h * w, 65536) rows), built on first use; None when noise_std == 0."""
         import torch
 
         if self.config.noise_std == 0:
@@ -644,9 +699,20 @@ class SyntheticScene:
         if self._noise_bank is None:
             rows = min(self.feature_height * self.feature_width, _MAX_NOISE_BANK_ROWS)
             seed = int(np.random.SeedSequence([self.config.seed, 4]).generate_state(1)[0])
-            bank = torch.randn((rows, self.feature_dim), generator=torch.Generator().manual_seed(seed))
-            self._noise_bank = bank.mul_(self.config.noise_std)
-        return self._noise_bank
+            vectors = torch.randn((rows, self.feature_dim), generator=torch.Generator().manual_seed(seed))
+            vectors.mul_(self.config.noise_std)
+            self._noise_bank = _NoiseBank(
+                vectors=vectors,
+                sq_norms=(vectors * vectors).sum(dim=1),
+                dot_embeddings=vectors @ torch.from_numpy(self.embeddings).T,
+            )
+        if device is None or torch.device(device).type == "cpu":
+            return self._noise_bank
+        key = str(device)
+        if key not in self._device_banks:  # one copy per device, not a 134 MB transfer per frame
+            bank = self._noise_bank
+            self._device_banks[key] = _NoiseBank(bank.vectors.to(device), bank.sq_norms.to(device), bank.dot_embeddings.to(device))
+        return self._device_banks[key]
 
     # -- writing --------------------------------------------------------------------------------------------------
 
@@ -712,12 +778,42 @@ class SyntheticScene:
         return output_dir
 
 
-def _gaussian_matrix(n: int, sigma: float):
+@contextlib.contextmanager
+def _torch_threads(num_threads: int) -> Iterator[None]:
+    """Run the body with ``num_threads`` torch intra-op threads (0: unchanged), then restore the previous count."""
+    import torch
+
+    previous = torch.get_num_threads()
+    if num_threads == 0 or num_threads == previous:
+        yield
+        return
+    torch.set_num_threads(num_threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
+@dataclass(frozen=True)
+class _NoiseBank:
+    """Gaussian noise vectors that feature maps draw their per-pixel noise from, with their products for the norms."""
+
+    vectors: Float[torch.Tensor, "P D"]
+    """Gaussian vectors, std noise_std per component."""
+    sq_norms: Float[torch.Tensor, " P"]
+    """Squared norm of each vector."""
+    dot_embeddings: Float[torch.Tensor, "P K"]
+    """Dot product of each vector with each instance embedding."""
+
+
+def _gaussian_matrix(n: int, sigma: float) -> Float[torch.Tensor, "n n"]:
     """torch [n, n] row-stochastic Gaussian blur matrix of std sigma pixels; rows renormalized at the borders."""
     import torch
 
-    x = torch.arange(n, dtype=torch.float32)
-    g = torch.exp(-0.5 * ((x[:, None] - x[None, :]) / float(sigma)) ** 2)
+    offsets = torch.arange(-(n - 1), n, dtype=torch.float32)
+    kernel = torch.exp(-0.5 * (offsets / float(sigma)) ** 2)  # 2n - 1 values instead of n^2 exponentials
+    index = torch.arange(n)
+    g = kernel[index[:, None] - index[None, :] + (n - 1)]
     return g / g.sum(dim=1, keepdim=True)
 
 
@@ -749,6 +845,8 @@ def _validate_config(cfg: SyntheticSceneConfig) -> None:
         raise ValueError(f"max_scale and noise_std must be >= 0, got {cfg.max_scale} and {cfg.noise_std}.")
     if not 0 < cfg.fov_degrees < 180:
         raise ValueError(f"fov_degrees must be in (0, 180), got {cfg.fov_degrees}.")
+    if not isinstance(cfg.feature_threads, (int, np.integer)) or cfg.feature_threads < 0:
+        raise ValueError(f"feature_threads must be an integer >= 0, got {cfg.feature_threads!r}.")
     if not 0 < cfg.arc_degrees <= 360:
         raise ValueError(f"arc_degrees must be in (0, 360], got {cfg.arc_degrees}.")
     if cfg.room_half_extent <= 0 or cfg.room_height <= 0 or cfg.layout_radius < 0:
