@@ -155,7 +155,10 @@ def _reseed_empty(
         centres[gi, slots[: worst.numel()]] = x[gi, worst]
 
 
-def _fit_faiss(x: Float[Tensor, "G n D"], k: int, config: KMeansConfig) -> Float[Tensor, "G K D"]:
+def _fit_faiss(
+    x: Float[Tensor, "G n D"], k: int, config: KMeansConfig, seeds: Float[Tensor, "G K D"]
+) -> Float[Tensor, "G K D"]:
+    """Lloyd iterations in faiss, started from our seeding (faiss alone seeds at random: worse optima)."""
     try:
         import faiss
     except ImportError as e:
@@ -166,7 +169,7 @@ def _fit_faiss(x: Float[Tensor, "G n D"], k: int, config: KMeansConfig) -> Float
     for gi in range(x.shape[0]):
         data = x[gi].detach().float().cpu().contiguous().numpy()
         km = faiss.Kmeans(data.shape[1], k, niter=max(1, config.max_iters), spherical=True, seed=config.seed)
-        km.train(data)
+        km.train(data, init_centroids=seeds[gi].detach().float().cpu().contiguous().numpy())
         centres.append(torch.from_numpy(km.centroids.copy()))
     return normalize(torch.stack(centres).to(device=x.device, dtype=x.dtype))
 
@@ -192,14 +195,13 @@ def spherical_kmeans(x: Float[Tensor, "G n D"], k: int, config: KMeansConfig | N
     x = normalize(x.float())
     block = config.max_block_elements
 
-    if config.backend == "faiss":
-        centres = _fit_faiss(x, k, config)
-        indices, best = assign(x, centres, block)
-        return KMeansResult(centres, indices, best.mean(dim=1), config.max_iters)
-
     generator = torch.Generator(device=x.device)
     generator.manual_seed(config.seed)
     centres = _seed_kmeanspp(x, k, generator) if config.init == "kmeans++" else _seed_random(x, k, generator)
+    if config.backend == "faiss":
+        centres = _fit_faiss(x, k, config, centres)
+        indices, best = assign(x, centres, block)
+        return KMeansResult(centres, indices, best.mean(dim=1), config.max_iters)
     indices, best = assign(x, centres, block)
     objective = best.mean(dim=1)
     iterations = 0
