@@ -331,6 +331,8 @@ class Demo:
             threshold=self.threshold,
         )
         table = Table(title=f"demo: '{report['prompt']}' on the synthetic scene")
+        table.add_column("metric")
+        table.add_column("value")
         for key in (
             "frames",
             "mean_iou_vqff",
