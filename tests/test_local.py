@@ -60,3 +60,14 @@ def test_shape_errors():
         local_quantize(torch.zeros(2, 4, 4, 3), torch.zeros(4, 5, dtype=torch.long), 1)
     with pytest.raises(ValueError, match=r"\[M, H, W, D\]"):
         local_quantize(torch.zeros(2, 2, 4, 4, 3), torch.zeros(4, 4, dtype=torch.long), 1)
+
+
+@pytest.mark.gpu
+def test_cuda_local_quantization_is_deterministic_and_matches_cpu():
+    g = torch.Generator().manual_seed(0)
+    feats = torch.randn(4, 120, 160, 64, generator=g)
+    labels = torch.randint(0, 900, (120, 160), generator=g)
+    runs = [local_quantize(feats.cuda(), labels.cuda(), 900).cpu() for _ in range(3)]
+    assert all(torch.equal(runs[0], r) for r in runs[1:])  # bitwise: k-means ties must not flip between runs
+    torch.testing.assert_close(runs[0], local_quantize(feats, labels, 900), atol=1e-5, rtol=1e-5)
+    assert not torch.are_deterministic_algorithms_enabled()  # the scoped switch is restored

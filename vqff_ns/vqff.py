@@ -237,7 +237,11 @@ class VQFeatureField:
         """Checks shapes and index ranges; raises :class:`VQFFFormatError` naming what is inconsistent."""
         if self.labels.ndim != 3:
             raise VQFFFormatError(f"labels must be [N, H, W], got {self.labels.shape}")
+        if self.labels.dtype not in (np.uint16, np.int32) or self.superpixel_counts.dtype.kind not in "iu":
+            raise VQFFFormatError(f"labels must be uint16/int32 and counts integers, got {self.labels.dtype}, {self.superpixel_counts.dtype}")
         n = self.labels.shape[0]
+        if n == 0 or self.labels.shape[1] == 0 or self.labels.shape[2] == 0:
+            raise VQFFFormatError(f"a VQ-FF needs at least one frame of non-empty maps, got labels {self.labels.shape}")
         if self.superpixel_counts.ndim != 2 or self.superpixel_counts.shape[0] != n:
             raise VQFFFormatError(f"superpixel_counts must be [N={n}, S], got {self.superpixel_counts.shape}")
         s = self.superpixel_counts.shape[1]
@@ -247,13 +251,18 @@ class VQFeatureField:
             raise VQFFFormatError("frame names are not unique")
         if self.camera_to_worlds is not None and self.camera_to_worlds.shape != (n, 4, 4):
             raise VQFFFormatError(f"camera_to_worlds must be [N={n}, 4, 4], got {self.camera_to_worlds.shape}")
-        if n and int(self.labels.max(initial=0)) >= s:
-            raise VQFFFormatError(f"a label reaches {int(self.labels.max())} but there are only {s} superpixel slots")
+        if int(self.labels.max()) >= s or int(self.labels.min()) < 0:
+            raise VQFFFormatError(f"labels span [{int(self.labels.min())}, {int(self.labels.max())}] but there are {s} superpixel slots")
+        h, w = self.labels.shape[1:]
+        if (self.superpixel_counts.sum(axis=1) != h * w).any():
+            raise VQFFFormatError("superpixel_counts do not add up to the pixels of each frame")
         if not self.feature_sets:
             raise VQFFFormatError("a VQ-FF needs at least one feature set")
         for name, fs in self.feature_sets.items():
-            if fs.codebook.ndim != 2:
-                raise VQFFFormatError(f"set {name!r}: codebook must be [K, D], got {fs.codebook.shape}")
+            if fs.codebook.ndim != 2 or fs.codebook.dtype.kind != "f":
+                raise VQFFFormatError(f"set {name!r}: codebook must be a float [K, D], got {fs.codebook.dtype} {fs.codebook.shape}")
+            if fs.tables.dtype.kind not in "iu":
+                raise VQFFFormatError(f"set {name!r}: tables must be integers, got {fs.tables.dtype}")
             if fs.tables.ndim != 3 or fs.tables.shape[0] != n or fs.tables.shape[2] != s:
                 raise VQFFFormatError(f"set {name!r}: tables must be [N={n}, M, S={s}], got {fs.tables.shape}")
             m = fs.tables.shape[1]
@@ -335,6 +344,10 @@ class VQFeatureField:
             )
         except KeyError as e:
             raise VQFFFormatError(f"{path}: missing entry {e} - the file is incomplete or not a VQ-FF") from None
+        except (TypeError, ValueError) as e:
+            if isinstance(e, VQFFFormatError):
+                raise
+            raise VQFFFormatError(f"{path}: inconsistent contents ({e})") from None
 
 
 def write_atomic(path: Path, data: bytes) -> None:
@@ -342,6 +355,10 @@ def write_atomic(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        # mkstemp makes 0600 files; give the result the mode a plain open() would (0666 minus the umask).
+        umask = os.umask(0)
+        os.umask(umask)
+        os.fchmod(fd, 0o666 & ~umask)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
@@ -353,20 +370,26 @@ def write_atomic(path: Path, data: bytes) -> None:
 
 
 def _read_safetensors(path: Path) -> tuple[dict[str, Any], dict[str, ndarray]]:
-    from safetensors.numpy import load
+    """Header checks on the first bytes, then each tensor read once (no second in-memory copy of the file)."""
+    from safetensors import safe_open
 
-    raw = path.read_bytes()
-    if len(raw) < 8:
-        raise VQFFFormatError(f"{path}: file is truncated ({len(raw)} bytes) or not a VQ-FF")
-    header_len = int.from_bytes(raw[:8], "little")
-    if header_len <= 0 or 8 + header_len > len(raw):
-        raise VQFFFormatError(f"{path}: header length {header_len} exceeds the file - truncated or not a VQ-FF")
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(8)
+        if len(head) < 8:
+            raise VQFFFormatError(f"{path}: file is truncated ({size} bytes) or not a VQ-FF")
+        header_len = int.from_bytes(head, "little")
+        if header_len <= 0 or 8 + header_len > size:
+            raise VQFFFormatError(f"{path}: header length {header_len} exceeds the file - truncated or not a VQ-FF")
+        try:
+            header = json.loads(f.read(header_len))
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            raise VQFFFormatError(f"{path}: header is not valid JSON - corrupt or not a VQ-FF") from None
+    if not isinstance(header, dict):
+        raise VQFFFormatError(f"{path}: header is not a JSON object - corrupt or not a VQ-FF")
     try:
-        header = json.loads(raw[8 : 8 + header_len])
-    except (UnicodeDecodeError, json.JSONDecodeError):
-        raise VQFFFormatError(f"{path}: header is not valid JSON - corrupt or not a VQ-FF") from None
-    try:
-        tensors = load(raw)
+        with safe_open(path, framework="np") as f:
+            tensors = {key: f.get_tensor(key) for key in f.keys()}
     except Exception as e:  # safetensors raises its own SafetensorError for truncated data
         raise VQFFFormatError(f"{path}: tensor data is corrupt or truncated ({e})") from None
     return header, tensors
@@ -388,7 +411,31 @@ def _parse_metadata(header: dict[str, Any], path: Path) -> dict[str, Any]:
             f"{path}: VQ-FF format version {version} is not supported by this vqff_ns (reads version "
             f"{FORMAT_VERSION}); upgrade vqff_ns or re-export the scene"
         )
+    _check_metadata_schema(meta, path)
     return meta
+
+
+def _check_metadata_schema(meta: Any, path: Path) -> None:
+    """Types of the metadata fields, so a hand-edited or foreign header fails here and not deep in numpy."""
+
+    def fail(what: str) -> None:
+        raise VQFFFormatError(f"{path}: metadata {what}")
+
+    if not isinstance(meta.get("frame_names"), list) or not all(isinstance(n, str) for n in meta["frame_names"]):
+        fail("'frame_names' must be a list of strings")
+    sets = meta.get("feature_sets")
+    if not isinstance(sets, list) or not sets or not all(isinstance(s, dict) for s in sets):
+        fail("'feature_sets' must be a non-empty list of objects")
+    for s in sets:
+        if not isinstance(s.get("name"), str) or not s["name"]:
+            fail("feature set without a string 'name'")
+        scales = s.get("scales")
+        if not isinstance(scales, list) or not all(isinstance(v, int | float) for v in scales):
+            fail(f"feature set {s['name']!r}: 'scales' must be a list of numbers")
+        if s.get("encoder") is not None and not isinstance(s["encoder"], dict):
+            fail(f"feature set {s['name']!r}: 'encoder' must be an object or null")
+    if not isinstance(meta.get("batches", []), list) or not isinstance(meta.get("extra", {}), dict):
+        fail("'batches' must be a list and 'extra' an object")
 
 
 def as_tensor(array: ndarray, device: torch.device | str = "cpu", dtype: torch.dtype | None = None) -> torch.Tensor:

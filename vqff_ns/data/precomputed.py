@@ -17,15 +17,18 @@ from numpy import ndarray
 
 from vqff_ns.quantize.quantizer import FrameInput
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".JPG", ".JPEG", ".PNG")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
 def load_image(path: Path) -> UInt8[ndarray, "H W 3"]:
     """Reads an image file as uint8 RGB."""
-    from PIL import Image
+    from PIL import Image, UnidentifiedImageError
 
-    with Image.open(path) as im:
-        return np.asarray(im.convert("RGB"))
+    try:
+        with Image.open(path) as im:
+            return np.asarray(im.convert("RGB"))
+    except (UnidentifiedImageError, OSError) as e:
+        raise ValueError(f"cannot read image {path}: {e}") from None
 
 
 def list_images(images_dir: Path) -> list[Path]:
@@ -33,9 +36,13 @@ def list_images(images_dir: Path) -> list[Path]:
     images_dir = Path(images_dir)
     if not images_dir.is_dir():
         raise FileNotFoundError(f"images directory not found: {images_dir}")
-    files = sorted(p for p in images_dir.iterdir() if p.suffix in IMAGE_SUFFIXES)
+    files = sorted(p for p in images_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
     if not files:
-        raise FileNotFoundError(f"no images ({', '.join(IMAGE_SUFFIXES[:3])}) in {images_dir}")
+        raise FileNotFoundError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {images_dir}")
+    stems = [p.stem for p in files]
+    dupes = sorted({s for s in stems if stems.count(s) > 1})
+    if dupes:
+        raise ValueError(f"{images_dir}: several images share a name stem ({dupes[0]}.*); frames are named by stem")
     return files
 
 
@@ -74,6 +81,14 @@ class PrecomputedFeatures:
             )
         first = self._open(0)
         self.num_scales, self.height, self.width, self.dim = first.shape
+
+    def fingerprint(self) -> list[tuple[str, int, int]]:
+        """(name, size, mtime_ns) of every feature file: a resumed run with changed files is a different job."""
+        out = []
+        for p in self.images:
+            st = (self.features_dir / f"{p.stem}.npy").stat()
+            out.append((p.stem, st.st_size, st.st_mtime_ns))
+        return out
 
     @property
     def frame_names(self) -> list[str]:

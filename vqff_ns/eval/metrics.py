@@ -32,7 +32,6 @@ def dense_query(
     features: Float[ndarray, "M H W D"],
     positive: Float[ndarray, " D"],
     negatives: Float[ndarray, "Q D"],
-    threshold: float = 0.5,
 ) -> tuple[int, float, Float[ndarray, "H W"]]:
     """LERF-style query of uncompressed maps: per-scale relevancy, the scale with the highest max, its map.
 

@@ -7,6 +7,8 @@ superpixels and all scales of a frame; no Python loop over superpixels.
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 from jaxtyping import Float, Int
 from torch import Tensor
@@ -46,8 +48,24 @@ def local_quantize(
         raise ValueError(f"labels {tuple(labels.shape)} do not match the feature maps' (H, W) = {(h, w)}")
     flat = normalize(features.reshape(m, h * w, d).float())
     sums = torch.zeros(m, num_segments, d, dtype=flat.dtype, device=flat.device)
-    sums.index_add_(1, labels.reshape(-1).to(flat.device).long(), flat)
+    with _deterministic(flat.device):
+        sums.index_add_(1, labels.reshape(-1).to(flat.device).long(), flat)
     return normalize(sums)
+
+
+@contextlib.contextmanager
+def _deterministic(device: torch.device):
+    """index_add_ on CUDA sums with float atomics (bits differ run to run, k-means ties flip); PyTorch's
+    deterministic mode switches it to a deterministic kernel. Scoped to this call; CPU is deterministic already."""
+    if device.type != "cuda" or torch.are_deterministic_algorithms_enabled():
+        yield
+        return
+    warn_only = torch.is_deterministic_algorithms_warn_only_enabled()
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(False, warn_only=warn_only)
 
 
 def decode_local(codebook: Float[Tensor, "M S D"], labels: Int[Tensor, "H W"]) -> Float[Tensor, "M H W D"]:

@@ -44,6 +44,8 @@ class QuantizerConfig:
     """Global codebook size as a fraction of the pooled local codebook size, K = ceil(alpha * |C_pooled|)."""
     batch_size: int = 16
     """Consecutive frames pooled into one global quantization (B)."""
+    codebook_size: int | None = None
+    """Fixed K per batch and scale instead of ceil(alpha * pooled) (e.g. to compare quantizers at equal size)."""
     kmeans: KMeansConfig = field(default_factory=KMeansConfig)
     """Spherical k-means settings."""
     device: str = "cpu"
@@ -56,6 +58,9 @@ class QuantizerConfig:
             raise ValueError(f"alpha must be in (0, 1], got {self.alpha}")
         if self.local_quantizer not in ("superpixel", "patch"):
             raise ValueError(f"unknown local quantizer {self.local_quantizer!r}; use 'superpixel' or 'patch'")
+        if self.codebook_size is not None and self.codebook_size < 1:
+            raise ValueError(f"codebook_size must be >= 1, got {self.codebook_size}")
+        check_device(self.device)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -122,61 +127,91 @@ def frame_partition(
     return compute_superpixels(image, config.superpixels, size=size)
 
 
-def quantize_batch(frames: Sequence[FrameInput], config: QuantizerConfig) -> QuantizedBatch:
-    """Superpixels, local and global quantization of one batch of frames (all feature sets)."""
-    if not frames:
-        raise ValueError("quantize_batch needs at least one frame")
-    set_names = list(frames[0].features)
-    if not set_names:
-        raise ValueError(f"frame {frames[0].name!r} has no feature maps")
+@dataclass
+class LocalFrame:
+    """One frame after local quantization: its partition and its local codebooks (the maps are gone)."""
+
+    name: str
+    labels: Int[ndarray, "H W"]
+    num_segments: int
+    codebooks: dict[str, Float[Tensor, "M S D"]]
+    """Per feature set: spherical mean of every superpixel at every scale (on the quantization device)."""
+    camera_to_world: Float[ndarray, "4 4"] | None
+    timings: dict[str, float]
+
+
+def _check_frame(frame: FrameInput, expected_sets: Sequence[str] | None) -> tuple[int, int]:
+    """Validates one frame's feature maps; returns their (H, W)."""
+    names = list(frame.features)
+    if not names:
+        raise ValueError(f"frame {frame.name!r} has no feature maps")
+    if expected_sets is not None and sorted(names) != sorted(expected_sets):
+        raise ValueError(f"frame {frame.name!r} has feature sets {names}, expected {list(expected_sets)}")
     size = None
-    for f in frames:
-        if list(f.features) != set_names:
-            raise ValueError(f"frame {f.name!r} has feature sets {list(f.features)}, expected {set_names}")
-        for name, feat in f.features.items():
-            if feat.ndim != 4:
-                raise ValueError(
-                    f"frame {f.name!r}, set {name!r}: features must be [M, H, W, D], got {tuple(feat.shape)}"
-                )
-            if size is None:
-                size = tuple(feat.shape[1:3])
-            elif tuple(feat.shape[1:3]) != size:
-                raise ValueError(
-                    f"frame {f.name!r}, set {name!r}: feature maps are {tuple(feat.shape[1:3])}, expected {size} "
-                    "(all frames and feature sets must share one resolution)"
-                )
+    for name, feat in frame.features.items():
+        if feat.ndim != 4:
+            raise ValueError(f"frame {frame.name!r}, set {name!r}: features must be [M, H, W, D], got {tuple(feat.shape)}")
+        if size is None:
+            size = tuple(feat.shape[1:3])
+        elif tuple(feat.shape[1:3]) != size:
+            raise ValueError(
+                f"frame {frame.name!r}, set {name!r}: feature maps are {tuple(feat.shape[1:3])}, expected {size} "
+                "(all feature sets of a frame must share one resolution)"
+            )
+    return size
+
+
+def local_stage(frame: FrameInput, config: QuantizerConfig, expected_sets: Sequence[str] | None = None) -> LocalFrame:
+    """Superpixels and local quantization of one frame; afterwards its feature maps can be freed."""
+    size = _check_frame(frame, expected_sets)
     device = torch.device(config.device)
-    timings = {"superpixels": 0.0, "local": 0.0, "global": 0.0}
-
     t = time.perf_counter()
-    partitions = [frame_partition(f.image, size, config) for f in frames]
-    timings["superpixels"] = time.perf_counter() - t
-    seg_counts = [s for _, s in partitions]
-    s_max = max(seg_counts)
-    labels = np.stack([lab for lab, _ in partitions])
-    counts = np.zeros((len(frames), s_max), dtype=np.int32)
-    for i, (lab, s) in enumerate(partitions):
-        counts[i, :s] = np.bincount(lab.reshape(-1), minlength=s)
+    labels, segments = frame_partition(frame.image, size, config)
+    t_sp = time.perf_counter() - t
+    t = time.perf_counter()
+    labels_t = torch.from_numpy(labels).to(device)
+    codebooks = {name: local_quantize(feat.to(device), labels_t, segments) for name, feat in frame.features.items()}
+    _sync(device)
+    return LocalFrame(
+        frame.name, labels, segments, codebooks, frame.camera_to_world, {"superpixels": t_sp, "local": time.perf_counter() - t}
+    )
 
+
+def global_stage(frames: Sequence[LocalFrame], config: QuantizerConfig) -> QuantizedBatch:
+    """Global quantization of a batch: spherical k-means over the pooled local codebooks, per set and scale."""
+    if not frames:
+        raise ValueError("a batch needs at least one frame")
+    size = frames[0].labels.shape
+    set_names = list(frames[0].codebooks)
+    for f in frames:
+        if f.labels.shape != size:
+            raise ValueError(
+                f"frame {f.name!r} has maps of {f.labels.shape}, expected {size} (all frames must share one resolution)"
+            )
+        if list(f.codebooks) != set_names:
+            raise ValueError(f"frame {f.name!r} has feature sets {list(f.codebooks)}, expected {set_names}")
+    device = torch.device(config.device)
+    seg_counts = [f.num_segments for f in frames]
+    s_max = max(seg_counts)
+    counts = np.zeros((len(frames), s_max), dtype=np.int32)
+    for i, f in enumerate(frames):
+        counts[i, : f.num_segments] = np.bincount(f.labels.reshape(-1), minlength=f.num_segments)
+    timings = {
+        "superpixels": sum(f.timings["superpixels"] for f in frames),
+        "local": sum(f.timings["local"] for f in frames),
+        "global": 0.0,
+    }
     codebooks: dict[str, ndarray] = {}
     tables: dict[str, ndarray] = {}
     for name in set_names:
         t = time.perf_counter()
-        local = []
-        for f, (lab, s) in zip(frames, partitions, strict=False):
-            feats = f.features[name].to(device)
-            local.append(local_quantize(feats, torch.from_numpy(lab).to(device), s))  # [M, S_i, D]
-        pooled = torch.cat(local, dim=1)  # [M, n, D]
-        _sync(device)
-        timings["local"] += time.perf_counter() - t
-
-        t = time.perf_counter()
-        k = num_clusters(pooled.shape[1], config.alpha)
+        pooled = torch.cat([f.codebooks[name] for f in frames], dim=1)  # [M, n, D]
+        n = pooled.shape[1]
+        k = num_clusters(n, config.alpha) if config.codebook_size is None else min(config.codebook_size, n)
         result = spherical_kmeans(pooled, k, config.kmeans)
         assignments = result.assignments.cpu().numpy()  # [M, n]
         _sync(device)
         timings["global"] += time.perf_counter() - t
-
         m = pooled.shape[0]
         batch_tables = np.zeros((len(frames), m, s_max), dtype=smallest_uint_dtype(k - 1))
         start = 0
@@ -185,17 +220,35 @@ def quantize_batch(frames: Sequence[FrameInput], config: QuantizerConfig) -> Qua
             start += s
         codebooks[name] = result.codebook.cpu().numpy().astype(np.float16)
         tables[name] = batch_tables
-
     poses = [f.camera_to_world for f in frames]
     return QuantizedBatch(
         frame_names=[f.name for f in frames],
-        labels=labels.astype(label_dtype(s_max)),
+        labels=np.stack([f.labels for f in frames]).astype(label_dtype(s_max)),
         counts=counts,
         codebooks=codebooks,
         tables=tables,
         camera_to_worlds=None if any(p is None for p in poses) else np.stack(poses).astype(np.float32),
         timings=timings,
     )
+
+
+def quantize_batch(frames: Sequence[FrameInput], config: QuantizerConfig) -> QuantizedBatch:
+    """Superpixels, local and global quantization of one batch of frames (all feature sets)."""
+    if not frames:
+        raise ValueError("quantize_batch needs at least one frame")
+    expected = list(frames[0].features)
+    return global_stage([local_stage(f, config, expected) for f in frames], config)
+
+
+def check_device(device: str | torch.device) -> torch.device:
+    """Parses a device string; CUDA without a GPU is a clear error, not an assertion deep inside torch."""
+    try:
+        device = torch.device(device)
+    except (RuntimeError, TypeError) as e:
+        raise ValueError(f"invalid device {device!r}: use 'cpu', 'cuda' or 'cuda:N'") from e
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {str(device)!r} asked for, but CUDA is not available here: use --device cpu")
+    return device
 
 
 def _sync(device: torch.device) -> None:
@@ -362,6 +415,9 @@ def quantize_frames(
     """
     if num_frames < 1:
         raise ValueError("no frames to quantize")
+    for name in sets:
+        if not name or "/" in name:
+            raise ValueError(f"feature-set name {name!r} must be non-empty and contain no '/'")
     job = job or {}
     job = {
         **job,
@@ -394,15 +450,20 @@ def quantize_frames(
         for index in range(num_batches):
             if index in done:
                 continue
-            t = time.perf_counter()
-            frames = [source(i) for i in range(index * b, min(num_frames, (index + 1) * b))]
-            source_time = time.perf_counter() - t
-            batch = quantize_batch(frames, config)
+            local_frames, source_time = [], 0.0
+            for i in range(index * b, min(num_frames, (index + 1) * b)):
+                t = time.perf_counter()
+                frame = source(i)
+                source_time += time.perf_counter() - t
+                # Local quantization right away: only one frame's maps exist at a time (memory O(M H W D)).
+                local_frames.append(local_stage(frame, config, expected_sets=list(sets)))
+                del frame
+            batch = global_stage(local_frames, config)
             batch.timings = {"source": source_time, **batch.timings}
             t = time.perf_counter()
             writer.write_batch(index, batch)
             batch.timings["write"] = time.perf_counter() - t
-            del frames
+            del local_frames
             if on_batch is not None:
                 on_batch(index, batch)
             bar.advance(task, len(batch.frame_names))

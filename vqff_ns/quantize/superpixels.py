@@ -25,10 +25,15 @@ class SuperpixelConfig:
     """Target number of superpixels per frame (SLIC's n_segments; the result is close to, not exactly, this)."""
     compactness: float = 5.0
     """SLIC compactness (lambda in the paper): higher gives squarer superpixels, lower follows colour edges."""
-    backend: SuperpixelBackend = "auto"
-    """'skimage' (always available), 'fast-slic' (optional, faster) or 'auto' (fast-slic when installed)."""
+    backend: SuperpixelBackend = "skimage"
+    """'skimage' (default, always available), 'fast-slic' (optional, faster) or 'auto' (fast-slic when installed;
+    resolved when the config is made, so the file and the resume check record the backend actually used)."""
 
     def __post_init__(self) -> None:
+        if self.backend not in ("auto", "skimage", "fast-slic"):
+            raise ValueError(f"unknown superpixel backend {self.backend!r}; use 'skimage', 'fast-slic' or 'auto'")
+        if self.backend == "auto":
+            self.backend = "fast-slic" if _fast_slic_available() else "skimage"
         if self.n_superpixels < 1:
             raise ValueError(f"n_superpixels must be >= 1, got {self.n_superpixels}")
         if self.compactness <= 0:

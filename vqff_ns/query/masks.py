@@ -163,9 +163,14 @@ class QueryEngine:
         self.feature_set = vqff.feature_set(feature_set)
         self.device = torch.device(device)
         m = self.feature_set.num_scales
+        if scales is not None and any(not -m <= int(s) < m for s in scales):
+            raise ValueError(f"scale indices {list(scales)} out of range for {m} scales")
         self.scale_ids = list(range(m)) if scales is None else [int(s) % m for s in scales]
         if not self.scale_ids:
             raise ValueError("scales must name at least one scale")
+        from vqff_ns.quantize.quantizer import check_device
+
+        check_device(device)
         self.codebook = as_tensor(self.feature_set.codebook, self.device, torch.float32)
         codes = self.feature_set.global_codes()[:, self.scale_ids]
         self.codes = as_tensor(codes, self.device)  # [N, M', S] rows of the codebook

@@ -10,7 +10,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Union
+from typing import Annotated, Literal, Union
 
 import tyro
 from rich.console import Console
@@ -45,7 +45,7 @@ class EncoderArgs:
 
 @dataclass
 class QuantizeArgs:
-    """Local and global quantization parameters (defaults are the paper's)."""
+    """Local and global quantization parameters (defaults are the paper's); the CLI view of QuantizerConfig."""
 
     n_superpixels: int = 1024
     """Superpixels per frame."""
@@ -53,33 +53,45 @@ class QuantizeArgs:
     """SLIC compactness."""
     alpha: float = 0.05
     """Global codebook size as a fraction of the pooled local codebooks."""
+    codebook_size: int | None = None
+    """Fixed codebook size per batch and scale instead of alpha (e.g. to compare quantizers at equal size)."""
     batch_size: int = 16
     """Frames per global quantization batch."""
-    local_quantizer: str = "superpixel"
-    """'superpixel' or 'patch' (baseline)."""
-    superpixel_backend: str = "auto"
-    """'auto', 'skimage' or 'fast-slic'."""
+    local_quantizer: Literal["superpixel", "patch"] = "superpixel"
+    """'superpixel' (the method) or 'patch' (the paper's baseline)."""
+    patch_size: int | None = None
+    """Patch size of the 'patch' quantizer (default: about n-superpixels patches)."""
+    superpixel_backend: Literal["skimage", "fast-slic", "auto"] = "skimage"
+    """Superpixel implementation; 'auto' takes fast-slic when installed."""
     kmeans_iters: int = 30
     """Maximum k-means iterations."""
-    kmeans_backend: str = "torch"
-    """'torch' or 'faiss'."""
+    kmeans_init: Literal["kmeans++", "random"] = "kmeans++"
+    """k-means seeding."""
+    kmeans_backend: Literal["torch", "faiss"] = "torch"
+    """k-means implementation ('faiss' needs faiss-cpu)."""
     seed: int = 0
     """k-means seed."""
-    device: str = "cpu"
-    """Device for quantization ('cpu' or 'cuda')."""
+    device: str | None = None
+    """Device for quantization ('cpu', 'cuda', 'cuda:1'); default: CUDA when available."""
 
     def config(self):
+        import torch
+
         from vqff_ns.quantize.kmeans import KMeansConfig
         from vqff_ns.quantize.quantizer import QuantizerConfig
         from vqff_ns.quantize.superpixels import SuperpixelConfig
 
         return QuantizerConfig(
-            superpixels=SuperpixelConfig(self.n_superpixels, self.compactness, self.superpixel_backend),  # type: ignore[arg-type]
-            local_quantizer=self.local_quantizer,  # type: ignore[arg-type]
+            superpixels=SuperpixelConfig(self.n_superpixels, self.compactness, self.superpixel_backend),
+            local_quantizer=self.local_quantizer,
+            patch_size=self.patch_size,
             alpha=self.alpha,
+            codebook_size=self.codebook_size,
             batch_size=self.batch_size,
-            kmeans=KMeansConfig(max_iters=self.kmeans_iters, seed=self.seed, backend=self.kmeans_backend),  # type: ignore[arg-type]
-            device=self.device,
+            kmeans=KMeansConfig(
+                max_iters=self.kmeans_iters, init=self.kmeans_init, seed=self.seed, backend=self.kmeans_backend
+            ),
+            device=self.device or ("cuda" if torch.cuda.is_available() else "cpu"),
         )
 
 
@@ -97,13 +109,13 @@ class Quantize:
     """Scale value of each of the M maps (default 0..M-1)."""
     set_name: str = "features"
     """Name of the feature set in the file."""
-    quantization: QuantizeArgs = field(default_factory=QuantizeArgs)
-    encoder: EncoderArgs = field(default_factory=EncoderArgs)
+    quantization: Annotated[QuantizeArgs, tyro.conf.OmitArgPrefixes] = field(default_factory=QuantizeArgs)
+    encoder: Annotated[EncoderArgs, tyro.conf.OmitArgPrefixes] = field(default_factory=EncoderArgs)
     resume: bool = False
     """Continue an interrupted run from its last finished batch."""
 
     def main(self) -> None:
-        from vqff_ns.data.precomputed import PrecomputedFeatures
+        from vqff_ns.data.precomputed import PrecomputedFeatures, load_image
         from vqff_ns.quantize.quantizer import FeatureSetInfo, quantize_frames
 
         source = PrecomputedFeatures(self.images_dir, self.features_dir, set_name=self.set_name)
@@ -125,8 +137,10 @@ class Quantize:
             metadata={
                 "images_dir": str(Path(self.images_dir).resolve()),
                 "image_files": [p.name for p in source.images],
+                "source_image_size": list(load_image(source.images[0]).shape[:2]),
             },
-            job={"images": [p.name for p in source.images], "features_dir": str(Path(self.features_dir).resolve())},
+            # Names, sizes and mtimes of the feature files: resuming over regenerated features is refused.
+            job={"features": source.fingerprint(), "features_dir": str(Path(self.features_dir).resolve())},
             resume=self.resume,
         )
         CONSOLE.print(f"[green]wrote[/green] {self.output} ({vqff.num_frames} frames, {time.perf_counter() - t:.1f} s)")
@@ -200,7 +214,7 @@ class Export:
     """For other nerfstudio models: the output holding the feature map."""
     superpixel_image: str = "rendered"
     """Superpixels on the 'rendered' RGB or the 'dataset' image."""
-    quantization: QuantizeArgs = field(default_factory=QuantizeArgs)
+    quantization: Annotated[QuantizeArgs, tyro.conf.OmitArgPrefixes] = field(default_factory=QuantizeArgs)
     resume: bool = False
     """Continue an interrupted export from its last finished batch."""
 
@@ -397,7 +411,7 @@ def run(command) -> int:
 
     try:
         command.main()
-    except (ValueError, FileNotFoundError, KeyError, IndexError, ImportError, VQFFFormatError) as e:
+    except (ValueError, OSError, KeyError, IndexError, ImportError, VQFFFormatError) as e:
         message = e.args[0] if isinstance(e, KeyError) and e.args else e
         CONSOLE.print(f"[bold red]error:[/bold red] {message}")
         return 2

@@ -1,0 +1,565 @@
+"""vqff-langsplat: splatfacto whose Gaussians carry language latents at LangSplat's 3 semantic levels.
+
+Every Gaussian has a ``latent_dim`` latent per level (subpart, part, whole: ``gauss_params["language_latents"]``
+[N, 3, latent_dim]), rasterized in the same call as its colour: SH are evaluated per view and the latents appended
+as extra channels, 3 + 3 * latent_dim in all (27 for the default 8, which gsplat pads to 32). A small MLP decoder,
+trained on the scene, maps a rendered latent to a unit CLIP embedding. LangSplat instead compresses CLIP 512 -> 3
+with a scene autoencoder trained before the splats; here the decoder is trained through the rendering, against the
+teacher at ``language_pixels`` random pixels per level and iteration (cosine and L1 on unit vectors), so memory
+does not grow with the image or CLIP size.
+
+Latent size: 8 per level by default. Measured on the synthetic scene (``benchmarks/langsplat_benchmark.py --preset
+tiny``: 24 frames of 48x64, 1500 Gaussians, 200 CPU iterations; mean cosine to the ground truth on the 2 held-out
+views, subpart / part / whole): 3 latents 0.735 / 0.849 / 0.843, 8 latents 0.766 / 0.853 / 0.846, 16 latents
+0.774 / 0.855 / 0.847. Three fit the finest level clearly worse; 16 add little while rasterizing 51 channels (gsplat
+pads them to 64) instead of 27 (padded to 32).
+
+Rendering goes through :func:`vqff_ns.render.rasterize`: gsplat on CUDA, the pure-torch rasterizer elsewhere, so the
+model trains and renders with ``--machine.device-type cpu``; none of splatfacto's ``.cuda()`` calls is reached
+(seed colours are set here on the CPU, the intrinsics follow the model's device). splatfacto's ``get_outputs`` has
+no seam for extra channels or another rasterizer, so :meth:`VQFFLangSplatModel._rasterize` re-states its camera
+handling (camera optimizer, crop box, resolution schedule, SH degree schedule, densification hooks) around our
+rasterizer; everything else (losses, metrics, densification strategy, checkpoints) is splatfacto's through
+``super()``. The latents live in ``gauss_params``, so splatfacto's densification (gsplat's DefaultStrategy, which
+splits, duplicates and prunes every entry of ``gauss_params`` with its optimizer state) keeps them in sync.
+
+Export reads the field through :meth:`render_feature_scales` (levels 0, 1, 2) and :meth:`feature_encoder_spec`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import torch
+import torch.nn.functional as F
+from jaxtyping import Float
+from nerfstudio.cameras.cameras import Cameras
+from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoModelConfig
+from nerfstudio.utils.rich_utils import CONSOLE
+from torch import Tensor, nn
+from torch.nn import Parameter
+
+from vqff_ns.data.langsplat_datamanager import LANGUAGE_METADATA_KEY
+from vqff_ns.data.regions import SEMANTIC_LEVELS
+
+EXTRA_STATE_VERSION = 1
+"""Version of the teacher description stored in checkpoints (``get_extra_state``)."""
+
+
+@dataclass
+class VQFFLangSplatModelConfig(SplatfactoModelConfig):
+    """splatfacto with per-Gaussian language latents at 3 semantic levels and a latent -> CLIP decoder."""
+
+    _target: type = field(default_factory=lambda: VQFFLangSplatModel)
+    """Model class to instantiate."""
+    latent_dim: int = 8
+    """Latent channels per Gaussian and level (LangSplat: 3); 3 levels of 8 plus RGB rasterize as 27 -> 32 channels."""
+    decoder_hidden_dims: tuple[int, ...] = (64, 128)
+    """Hidden layer widths of the latent -> CLIP decoder MLP (shared by the levels)."""
+    language_cosine_weight: float = 1.0
+    """Weight of the mean (1 - cosine) between decoded and teacher embeddings."""
+    language_l1_weight: float = 0.1
+    """Weight of the mean L1 distance between the unit decoded and unit teacher embeddings (summed over channels)."""
+    language_pixels: int = 4096
+    """Teacher pixels per level per iteration that the language loss decodes and compares; 0: all of them."""
+    latent_init_std: float = 0.1
+    """Std of the random initial latents (new Gaussians from densification copy their parent's)."""
+    language_dim: int | None = None
+    """CLIP dimension D; None takes it from the teacher features (set it to check them)."""
+    rasterize_backend: Literal["auto", "gsplat", "torch"] = "auto"
+    """Rasterizer: gsplat (CUDA), the pure-torch one (any device), or auto (gsplat on CUDA, torch elsewhere)."""
+    torch_chunk_elements: int = 1 << 21
+    """Torch rasterizer: pixel-Gaussian pairs per compositing step (bounds its memory)."""
+    decode_chunk_pixels: int = 1 << 16
+    """Pixels decoded at once when rendering feature maps, evaluation metrics and relevancy."""
+
+
+class LatentDecoder(nn.Module):
+    """MLP from a rendered latent to a unit CLIP embedding: latent_dim -> hidden dims (ReLU) -> out_dim."""
+
+    def __init__(self, latent_dim: int, hidden_dims: Sequence[int], out_dim: int) -> None:
+        super().__init__()
+        dims = [latent_dim, *hidden_dims, out_dim]
+        layers: list[nn.Module] = []
+        for i, (a, b) in enumerate(zip(dims[:-1], dims[1:], strict=True)):
+            layers.append(nn.Linear(a, b))
+            if i < len(dims) - 2:
+                layers.append(nn.ReLU(inplace=True))
+        self.mlp = nn.Sequential(*layers)
+
+    def forward(self, latents: Float[Tensor, "*bs L"]) -> Float[Tensor, "*bs D"]:
+        return F.normalize(self.mlp(latents), dim=-1)
+
+
+class VQFFLangSplatModel(SplatfactoModel):
+    """splatfacto + language latents; see the module docstring.
+
+    Attributes:
+        language_dim: CLIP dimension D of the teacher.
+        language_encoder_spec: spec of the teacher's CLIP encoder; None for foreign precomputed features.
+        language_decoder: the latent -> CLIP decoder.
+    """
+
+    config: VQFFLangSplatModelConfig
+    num_levels = len(SEMANTIC_LEVELS)
+
+    def populate_modules(self) -> None:
+        cfg = self.config
+        if cfg.latent_dim < 1:
+            raise ValueError(f"latent_dim must be >= 1, got {cfg.latent_dim}")
+        teacher = (self.kwargs.get("metadata") or {}).get(LANGUAGE_METADATA_KEY)
+        self.language_dim = _resolve_dim(cfg.language_dim, teacher)
+        if teacher is not None and int(teacher.get("num_levels", self.num_levels)) != self.num_levels:
+            raise ValueError(f"the teacher has {teacher['num_levels']} levels; vqff-langsplat needs {self.num_levels}")
+        self.language_encoder_spec: dict[str, Any] | None = None if teacher is None else teacher.get("encoder_spec")
+
+        # splatfacto puts seed colours on the GPU with .cuda(); give it none and set them here on the CPU.
+        seed_points = self.seed_points
+        seed_colors = None
+        if seed_points is not None and not cfg.random_init and seed_points[1].shape[0] > 0:
+            seed_colors = seed_points[1]
+            self.seed_points = (seed_points[0], seed_points[1][:0])
+        with _lazy_lpips():
+            super().populate_modules()
+        self.seed_points = seed_points
+        if seed_colors is not None:
+            rgb = seed_colors.float() / 255
+            features_dc = RGB2SH(rgb) if cfg.sh_degree > 0 else torch.logit(rgb, eps=1e-10)
+            self.gauss_params["features_dc"] = Parameter(features_dc)
+            self.gauss_params["features_rest"] = Parameter(torch.zeros_like(self.gauss_params["features_rest"]))
+
+        self.gauss_params["language_latents"] = Parameter(
+            cfg.latent_init_std * torch.randn(self.num_points, self.num_levels, cfg.latent_dim)
+        )
+        self.language_decoder = LatentDecoder(cfg.latent_dim, cfg.decoder_hidden_dims, self.language_dim)
+
+        # Viewer: a prompt box; relevancy is rendered as extra outputs while a prompt is set.
+        from nerfstudio.viewer.viewer_elements import ViewerText
+
+        from vqff_ns.viewer.relevancy import PromptRelevancy
+
+        self._prompt = PromptRelevancy(self.language_encoder_spec)
+        self.relevancy_prompt = ViewerText(
+            "Relevancy prompt",
+            "",
+            cb_hook=self._on_prompt,
+            hint="Text query; shows the 'relevancy' (level with the highest peak) and 'relevancy_composited' outputs",
+        )
+
+    @property
+    def language_latents(self) -> Tensor:
+        return self.gauss_params["language_latents"]
+
+    # -- teacher description --------------------------------------------------------------------------------------
+
+    def feature_encoder_spec(self, feature: str = "clip") -> dict[str, Any] | None:
+        """Spec of the CLIP encoder of the teacher features; None when unknown (precomputed without a spec)."""
+        if feature != "clip":
+            raise ValueError(f"unknown feature {feature!r}; vqff-langsplat renders 'clip'")
+        return self.language_encoder_spec
+
+    def default_feature_scales(self) -> list[int]:
+        """The semantic levels 0 (subpart), 1 (part), 2 (whole): LangSplat's three "scales"."""
+        return list(range(self.num_levels))
+
+    def export_feature_sets(self) -> dict[str, list[int]]:
+        """Feature sets ``ns-vqff export`` writes: ``clip`` at the three levels."""
+        return {"clip": self.default_feature_scales()}
+
+    def get_extra_state(self) -> str:
+        """The teacher description, saved in checkpoints so that a loaded model knows its encoder."""
+        return json.dumps(
+            {
+                "version": EXTRA_STATE_VERSION,
+                "language_dim": self.language_dim,
+                "latent_dim": self.config.latent_dim,
+                "encoder_spec": self.language_encoder_spec,
+            }
+        )
+
+    def set_extra_state(self, state: Any) -> None:
+        data = json.loads(state) if isinstance(state, str) else dict(state)
+        for name, built in (("language_dim", self.language_dim), ("latent_dim", self.config.latent_dim)):
+            if int(data.get(name, built)) != built:
+                raise ValueError(
+                    f"the checkpoint has {name}={data[name]}, but this model was built with {name}={built}; load it "
+                    "with the config and teacher features it was trained with"
+                )
+        self.language_encoder_spec = data.get("encoder_spec", self.language_encoder_spec)
+        from vqff_ns.viewer.relevancy import PromptRelevancy
+
+        self._prompt = PromptRelevancy(self.language_encoder_spec)
+
+    # -- parameters -----------------------------------------------------------------------------------------------
+
+    def get_gaussian_param_groups(self) -> dict[str, list[Parameter]]:
+        groups = super().get_gaussian_param_groups()
+        groups["language_latents"] = [self.gauss_params["language_latents"]]
+        return groups
+
+    def get_param_groups(self) -> dict[str, list[Parameter]]:
+        groups = super().get_param_groups()
+        groups["language_decoder"] = list(self.language_decoder.parameters())
+        return groups
+
+    # -- rendering ------------------------------------------------------------------------------------------------
+
+    def _rasterize(self, camera: Cameras, *, rgb: bool, render_mode: str) -> tuple[Tensor, Tensor, int, int] | None:
+        """Renders [rgb | latents] (``rgb``) or latents alone for one camera; None when the crop box is empty.
+
+        splatfacto's camera handling around :func:`vqff_ns.render.rasterize`, device-agnostic.
+        Returns (render [1, H, W, X], alpha [1, H, W, 1], H, W).
+        """
+        from vqff_ns.render.cameras import world_to_camera
+        from vqff_ns.render.rasterize import rasterize
+
+        if self.training:
+            if camera.shape[0] != 1:
+                raise ValueError(f"training renders one camera at a time, got {camera.shape[0]}")
+            camera_to_worlds = self.camera_optimizer.apply_to_camera(camera)
+        else:
+            camera_to_worlds = camera.camera_to_worlds
+
+        crop_ids = None
+        if self.crop_box is not None and not self.training:
+            crop_ids = self.crop_box.within(self.means).squeeze()
+            if crop_ids.sum() == 0:
+                return None
+
+        def crop(x: Tensor) -> Tensor:
+            return x if crop_ids is None else x[crop_ids]
+
+        scale = self._get_downscale_factor()
+        camera.rescale_output_resolution(1 / scale)
+        viewmats = world_to_camera(camera_to_worlds.to(self.device))
+        Ks = camera.get_intrinsics_matrices().to(self.device)
+        W, H = int(camera.width.item()), int(camera.height.item())
+        self.last_size = (H, W)
+        camera.rescale_output_resolution(scale)
+        if self.config.rasterize_mode not in ("antialiased", "classic"):
+            raise ValueError(f"unknown rasterize_mode {self.config.rasterize_mode!r}; use 'classic' or 'antialiased'")
+
+        latents = crop(self.language_latents).reshape(-1, self.num_levels * self.config.latent_dim)
+        sh_degree = None
+        if rgb:
+            colors = torch.cat((crop(self.features_dc)[:, None, :], crop(self.features_rest)), dim=1)
+            if self.config.sh_degree > 0:
+                sh_degree = min(self.step // self.config.sh_degree_interval, self.config.sh_degree)
+            else:
+                colors = torch.sigmoid(colors).squeeze(1)  # [N, 1, 3] -> [N, 3]
+            features = latents
+        else:
+            colors, features = latents, None
+        render, alpha, self.info = rasterize(
+            means=crop(self.means),
+            quats=crop(self.quats),
+            scales=torch.exp(crop(self.scales)),
+            opacities=torch.sigmoid(crop(self.opacities)).squeeze(-1),
+            colors=colors,
+            features=features,
+            viewmats=viewmats,
+            Ks=Ks,
+            width=W,
+            height=H,
+            backend=self.config.rasterize_backend,
+            near_plane=0.01,
+            far_plane=1e10,
+            render_mode=render_mode,  # type: ignore[arg-type]
+            sh_degree=sh_degree,
+            absgrad=self.strategy.absgrad,
+            rasterize_mode=self.config.rasterize_mode,
+            chunk_elements=self.config.torch_chunk_elements,
+        )
+        if self.training:
+            self.strategy.step_pre_backward(
+                self.gauss_params, self.optimizers, self.strategy_state, self.step, self.info
+            )
+        return render, alpha, H, W
+
+    def get_outputs(self, camera: Cameras) -> dict[str, Tensor | list]:
+        """splatfacto's outputs (rgb, depth, accumulation, background) plus ``language_latents`` [H, W, 3 * L]; in
+        evaluation also one ``latents_<level>`` [H, W, L] view per level and, while a prompt is set, ``relevancy``
+        and ``relevancy_composited``."""
+        if not isinstance(camera, Cameras):
+            raise ValueError(f"get_outputs takes a nerfstudio Cameras, got {type(camera).__name__}")
+        render_mode = "RGB+ED" if self.config.output_depth_during_training or not self.training else "RGB"
+        result = self._rasterize(camera, rgb=True, render_mode=render_mode)
+        if result is None:
+            return self.get_empty_outputs(int(camera.width.item()), int(camera.height.item()), self.background_color)
+        render, alpha, H, W = result
+        background = self._get_background_color()
+        rgb = torch.clamp(render[..., :3] + (1 - alpha) * background, 0.0, 1.0)
+        if self.config.use_bilateral_grid and self.training:
+            if camera.metadata is not None and "cam_idx" in camera.metadata:
+                rgb = self._apply_bilateral_grid(rgb, camera.metadata["cam_idx"], H, W)
+        channels = self.num_levels * self.config.latent_dim
+        latents = render[0, ..., 3 : 3 + channels]
+        depth = None
+        if render_mode == "RGB+ED":
+            depth = render[..., -1:]
+            depth = torch.where(alpha > 0, depth, depth.detach().max()).squeeze(0)
+        if background.shape[0] == 3 and not self.training:
+            background = background.expand(H, W, 3)
+        outputs: dict[str, Tensor | list] = {
+            "rgb": rgb.squeeze(0),
+            "depth": depth,  # type: ignore[dict-item]
+            "accumulation": alpha.squeeze(0),
+            "background": background,
+            "language_latents": latents,
+        }
+        if not self.training:
+            per_level = latents.view(H, W, self.num_levels, self.config.latent_dim)
+            for level, name in enumerate(SEMANTIC_LEVELS):
+                outputs[f"latents_{name}"] = per_level[:, :, level]
+            if self._prompt.active:
+                from vqff_ns.viewer.relevancy import relevancy_images
+
+                per_level_relevancy = torch.stack(
+                    [self._decode_map(per_level[:, :, level], self._prompt) for level in range(self.num_levels)], -1
+                )
+                outputs.update(relevancy_images(per_level_relevancy, outputs["rgb"]))  # type: ignore[arg-type]
+        return outputs
+
+    def _decode_map(self, latents: Float[Tensor, "H W L"], reduce=None) -> Tensor:
+        """Decoded unit embeddings [H, W, D] of a latent map, or ``reduce(embeddings)`` [H, W] chunk by chunk."""
+        h, w = latents.shape[:2]
+        flat = latents.reshape(h * w, -1)
+        chunk = self.config.decode_chunk_pixels
+        parts = [self.language_decoder(flat[i : i + chunk]) for i in range(0, h * w, chunk)]
+        if reduce is not None:
+            parts = [reduce(p) for p in parts]
+        return torch.cat(parts).view(h, w, *parts[0].shape[1:]) if parts else flat.new_zeros(h, w, self.language_dim)
+
+    @torch.no_grad()
+    def render_feature_scales(
+        self,
+        camera: Cameras,
+        scales: Sequence[float] | Sequence[int],
+        feature: str = "clip",
+        *,
+        dtype: torch.dtype = torch.float32,
+        output_device: str | torch.device | None = None,
+    ) -> Float[Tensor, "M H W D"]:
+        """Unit CLIP feature maps of one camera at semantic levels ``scales`` (each 0, 1 or 2), the export's seam.
+
+        One rasterization of the latents of all levels (no RGB), then the decoder per level in chunks of
+        ``decode_chunk_pixels``. Renders in eval mode (restored after).
+
+        Args:
+            camera: one camera (``cameras[i : i + 1]``).
+            scales: levels to render, e.g. :meth:`default_feature_scales`; integral floats (1.0) are accepted.
+            feature: "clip" (the only feature of this model).
+            dtype: dtype of the result (float16 halves the memory of large exports).
+            output_device: where the result is assembled; None: the model's device.
+        """
+        if feature != "clip":
+            raise ValueError(f"unknown feature {feature!r}; vqff-langsplat renders 'clip'")
+        levels = _levels(scales, self.num_levels)
+        if not isinstance(camera, Cameras):
+            raise ValueError(f"camera must be a nerfstudio Cameras, got {type(camera).__name__}")
+        if camera.shape == ():
+            camera = camera.reshape((1,))
+        if camera.shape != (1,):
+            raise ValueError(f"render one camera at a time (cameras[i : i + 1]), got a batch of shape {camera.shape}")
+        was_training = self.training
+        self.eval()
+        try:
+            result = self._rasterize(camera.to(self.device), rgb=False, render_mode="RGB")
+            height, width = int(camera.height.item()), int(camera.width.item())
+            out = torch.zeros(
+                len(levels), height, width, self.language_dim, dtype=dtype, device=output_device or self.device
+            )
+            if result is None:
+                return out
+            render = result[0][0].view(height, width, self.num_levels, self.config.latent_dim)
+            for m, level in enumerate(levels):
+                out[m] = self._decode_map(render[:, :, level]).to(out)
+            return out
+        finally:
+            self.train(was_training)
+
+    # -- losses and metrics ---------------------------------------------------------------------------------------
+
+    def _check_targets(self, index: Tensor, table: Tensor) -> None:
+        if index.ndim != 3 or index.shape[0] != self.num_levels:
+            raise ValueError(f"language_index must be [{self.num_levels}, h, w], got {tuple(index.shape)}")
+        if table.ndim != 2 or table.shape[1] != self.language_dim:
+            raise ValueError(
+                f"language_table must be [R, {self.language_dim}] (the model's CLIP dimension), got "
+                f"{tuple(table.shape)}; the teacher features changed since the model was built"
+            )
+
+    def _language_errors(
+        self, latents: Float[Tensor, "H W C"], index: Tensor, table: Tensor, cells: Tensor
+    ) -> tuple[Float[Tensor, " 3"], Float[Tensor, " 3"], Float[Tensor, " 3"]]:
+        """Per level: mean (1 - cosine), mean L1 of unit vectors, and the number of teacher pixels compared.
+
+        ``cells`` [3, S]: row-major teacher cells per level. A cell (i, j) of an h x w teacher map over an H x W
+        render is compared with the rendered pixel that contains its centre; cells without a region are skipped.
+        """
+        H, W = latents.shape[:2]
+        _, h, w = index.shape
+        rows, cols = cells // w, cells % w
+        rows_r = ((rows.float() + 0.5) * (H / h)).long().clamp_(max=H - 1).to(latents.device)
+        cols_r = ((cols.float() + 0.5) * (W / w)).long().clamp_(max=W - 1).to(latents.device)
+        ids = torch.gather(index.view(self.num_levels, -1), 1, cells).long()
+        valid = (ids >= 0).to(latents.device)
+        targets = F.normalize(table[ids.clamp_min(0)].to(latents.device, torch.float32), dim=-1)
+        per_level = latents.view(H, W, self.num_levels, self.config.latent_dim)
+        level_idx = torch.arange(self.num_levels, device=latents.device)[:, None]
+        decoded = self.language_decoder(per_level[rows_r, cols_r, level_idx])  # [3, S, D]
+        count = valid.sum(dim=1)
+        cos = ((1 - (decoded * targets).sum(-1)) * valid).sum(1) / count.clamp_min(1)
+        l1 = ((decoded - targets).abs().sum(-1) * valid).sum(1) / count.clamp_min(1)
+        return cos, l1, count
+
+    def _random_cells(self, index: Tensor, pixels: int) -> Tensor:
+        """[3, S] random teacher cells per level (all cells when ``pixels`` is 0 or covers the map)."""
+        cells = index.shape[1] * index.shape[2]
+        if pixels <= 0 or pixels >= cells:
+            return torch.arange(cells, device=index.device).expand(self.num_levels, -1)
+        return torch.randint(cells, (self.num_levels, pixels), device=index.device)
+
+    def get_metrics_dict(self, outputs, batch) -> dict[str, Tensor]:
+        metrics = super().get_metrics_dict(outputs, batch)
+        if self.training and "language_index" in batch and "language_latents" in outputs:
+            index, table = batch["language_index"], batch["language_table"]
+            self._check_targets(index, table)
+            with torch.no_grad():
+                latents = outputs["language_latents"].detach()
+                cos, _, count = self._language_errors(latents, index, table, self._random_cells(index, 1024))
+            metrics["language_cosine"] = 1 - (cos * count).sum() / count.sum().clamp_min(1)
+        return metrics
+
+    def get_loss_dict(self, outputs, batch, metrics_dict=None) -> dict[str, Tensor]:
+        loss_dict = super().get_loss_dict(outputs, batch, metrics_dict)
+        if not self.training:
+            return loss_dict
+        if "language_index" not in batch:
+            raise ValueError(
+                "the training batch has no language targets; train vqff-langsplat with VQFFLangSplatDataManager "
+                "(pipeline.datamanager), which adds them"
+            )
+        index, table = batch["language_index"], batch["language_table"]
+        self._check_targets(index, table)
+        cells = self._random_cells(index, self.config.language_pixels)
+        cos, l1, _ = self._language_errors(outputs["language_latents"], index, table, cells)
+        loss_dict["language_loss"] = (
+            self.config.language_cosine_weight * cos.mean() + self.config.language_l1_weight * l1.mean()
+        )
+        return loss_dict
+
+    @torch.no_grad()
+    def get_image_metrics_and_images(self, outputs, batch) -> tuple[dict[str, float], dict[str, Tensor]]:
+        """splatfacto's image metrics plus ``language_cosine_<level>``: the mean cosine between decoded and teacher
+        embeddings over all teacher pixels of the image (when the batch has teacher maps)."""
+        metrics, images = super().get_image_metrics_and_images(outputs, batch)
+        if "language_index" in batch and "language_latents" in outputs:
+            latents, index, table = outputs["language_latents"], batch["language_index"], batch["language_table"]
+            self._check_targets(index, table)
+            cells, chunk = index.shape[1] * index.shape[2], max(1, self.config.decode_chunk_pixels)
+            total = torch.zeros(self.num_levels, device=latents.device)
+            compared = torch.zeros(self.num_levels, device=latents.device)
+            for start in range(0, cells, chunk):  # all teacher pixels, never [3, h * w, D] at once
+                chunk_cells = torch.arange(start, min(start + chunk, cells), device=index.device)
+                cos, _, count = self._language_errors(latents, index, table, chunk_cells.expand(self.num_levels, -1))
+                total += (1 - cos) * count
+                compared += count
+            for level, name in enumerate(SEMANTIC_LEVELS):
+                if compared[level] > 0:
+                    metrics[f"language_cosine_{name}"] = float(total[level] / compared[level])
+        return metrics, images
+
+    # -- viewer ---------------------------------------------------------------------------------------------------
+
+    def _on_prompt(self, element) -> None:
+        try:
+            self._prompt.set_prompt(element.value, device=self.device)
+        except ValueError as err:
+            CONSOLE.print(f"[bold yellow]Relevancy prompt ignored: {err}")
+
+
+def _levels(scales: Sequence[float] | Sequence[int], num_levels: int) -> list[int]:
+    """Semantic level indices from ``scales`` (ints, or floats with integral values)."""
+    levels = []
+    for s in scales:
+        if float(s) != int(float(s)) or not 0 <= int(float(s)) < num_levels:
+            raise ValueError(
+                f"vqff-langsplat renders semantic levels 0 (subpart), 1 (part), 2 (whole); got scale {s!r}. Pass "
+                "levels such as model.default_feature_scales()"
+            )
+        levels.append(int(float(s)))
+    if not levels:
+        raise ValueError("scales is empty; pass at least one level (e.g. model.default_feature_scales())")
+    return levels
+
+
+def _resolve_dim(configured: int | None, teacher: dict | None) -> int:
+    """The CLIP dimension: the teacher's, checked against the config where both are given."""
+    found = None if teacher is None else int(teacher["dim"])
+    if configured is not None and found is not None and int(configured) != found:
+        raise ValueError(
+            f"--pipeline.model.language-dim is {configured} but the teacher features have dimension {found}; fix "
+            f"the setting or use features of dimension {configured}"
+        )
+    if configured is not None:
+        return int(configured)
+    if found is not None:
+        return found
+    raise ValueError(
+        "VQFFLangSplatModel needs its teacher features' dimension: train it with VQFFLangSplatDataManager, which "
+        f"records it in the dataset metadata ('{LANGUAGE_METADATA_KEY}'), or set --pipeline.model.language-dim"
+    )
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# LPIPS without a download at construction
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+class LazyLPIPS:
+    """torchmetrics' LPIPS, built on first use instead of at model construction.
+
+    splatfacto builds LPIPS in ``populate_modules``, which downloads AlexNet weights (fails offline). Here the metric
+    is built when an evaluation first asks for it; if that fails, LPIPS is NaN with one warning and training and the
+    other metrics go on. Not an ``nn.Module``: it adds nothing to checkpoints.
+    """
+
+    def __init__(self, **kwargs) -> None:
+        self._kwargs = kwargs
+        self._metric = None
+        self._error: str | None = None
+
+    def __call__(self, preds: Tensor, target: Tensor) -> Tensor:
+        if self._metric is None and self._error is None:
+            from torchmetrics.image.lpip import LearnedPerceptualImagePatchSimilarity
+
+            try:
+                self._metric = LearnedPerceptualImagePatchSimilarity(**self._kwargs)
+            except Exception as err:  # download failures surface as anything from URLError to RuntimeError
+                self._error = f"{type(err).__name__}: {err}"
+                CONSOLE.print(
+                    f"[bold yellow]LPIPS is unavailable ({self._error}); it is reported as NaN. Put AlexNet's "
+                    "weights (alexnet-owt-7be5be79.pth) under $TORCH_HOME/hub/checkpoints to enable it."
+                )
+        if self._metric is None:
+            return torch.tensor(float("nan"))
+        self._metric = self._metric.to(preds.device)
+        return self._metric(preds, target)
+
+
+@contextlib.contextmanager
+def _lazy_lpips():
+    """Makes splatfacto's ``populate_modules`` build a :class:`LazyLPIPS` instead of torchmetrics' LPIPS."""
+    import torchmetrics.image.lpip as lpip_module
+
+    original = lpip_module.LearnedPerceptualImagePatchSimilarity
+    lpip_module.LearnedPerceptualImagePatchSimilarity = LazyLPIPS
+    try:
+        yield
+    finally:
+        lpip_module.LearnedPerceptualImagePatchSimilarity = original

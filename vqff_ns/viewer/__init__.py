@@ -1,0 +1,1 @@
+"""Viewer helpers: ``relevancy`` (text prompt -> LERF relevancy outputs). Submodules are imported directly."""

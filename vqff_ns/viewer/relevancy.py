@@ -1,0 +1,91 @@
+"""Relevancy of rendered CLIP embeddings to a text prompt, for the viewer's prompt box.
+
+The text encoder is rebuilt from the encoder spec the model was trained with (``model.feature_encoder_spec("clip")``)
+on the first prompt, so a run trained with a pretrained CLIP embeds prompts with that same CLIP. Relevancy is
+LERF's, against the canonical negatives (``vqff_ns.query.relevancy``).
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from jaxtyping import Float
+from nerfstudio.utils import colormaps
+from torch import Tensor
+
+from vqff_ns.query.relevancy import CANONICAL_NEGATIVES, relevancy
+
+
+class PromptRelevancy:
+    """Holds the current prompt's positive and negative embeddings and scores embeddings against them.
+
+    Args:
+        encoder_spec: spec of the CLIP encoder of the training features; None when unknown (prompts are refused).
+        negatives: negative phrases (LERF's canonical negatives).
+    """
+
+    def __init__(self, encoder_spec: dict[str, Any] | None, negatives: Sequence[str] = CANONICAL_NEGATIVES) -> None:
+        self.encoder_spec = encoder_spec
+        self.negatives = tuple(negatives)
+        self.prompt = ""
+        self._encoder = None
+        self._query: tuple[Tensor, Tensor] | None = None  # swapped as one object: the render thread reads it
+        self._lock = threading.Lock()
+
+    @property
+    def active(self) -> bool:
+        """Whether a prompt is set (relevancy outputs are rendered)."""
+        return self._query is not None
+
+    def set_prompt(self, prompt: str, device: str | torch.device) -> None:
+        """Embeds ``prompt`` (an empty prompt turns relevancy off).
+
+        Raises:
+            ValueError: when the training features came without an encoder spec, so prompts cannot be embedded.
+        """
+        prompt = prompt.strip()
+        if not prompt:
+            self.prompt, self._query = "", None
+            return
+        if self.encoder_spec is None:
+            raise ValueError(
+                "this model was trained on precomputed features without an encoder spec, so text prompts cannot be "
+                "embedded; retrain with --pipeline.datamanager.features-encoder-spec spec.json"
+            )
+        with self._lock:
+            if self._encoder is None:
+                from vqff_ns.encoders import build_encoder_from_spec
+
+                self._encoder = build_encoder_from_spec(self.encoder_spec, device=device)
+            with torch.no_grad():
+                positive = self._encoder.encode_text([prompt])[0].to(device)
+                negatives = self._encoder.encode_text(list(self.negatives)).to(device)
+        self.prompt, self._query = prompt, (positive, negatives)
+
+    def __call__(self, embeddings: Float[Tensor, "*bs D"]) -> Float[Tensor, " *bs"]:
+        """LERF relevancy in (0, 1) of each embedding to the current prompt."""
+        query = self._query
+        if query is None:
+            raise RuntimeError("no prompt is set")
+        positive, negatives = query
+        flat = embeddings.reshape(-1, embeddings.shape[-1])
+        return relevancy(flat, positive.to(flat.device), negatives.to(flat.device)).view(embeddings.shape[:-1])
+
+
+def relevancy_images(
+    per_scale: Float[Tensor, "H W M"], rgb: Float[Tensor, "H W 3"]
+) -> dict[str, Float[Tensor, "H W C"]]:
+    """LERF's viewer outputs from per-scale relevancy maps: the map of the scale whose peak is highest.
+
+    Returns ``relevancy`` [H, W, 1] (values in (0, 1); the viewer applies its colormap) and
+    ``relevancy_composited`` [H, W, 3]: turbo where relevancy exceeds 0.5 (rescaled to its peak), RGB elsewhere.
+    """
+    best = int(per_scale.reshape(-1, per_scale.shape[-1]).amax(dim=0).argmax())
+    rel = per_scale[..., best : best + 1]
+    above = (rel - 0.5).clamp(0, 1)
+    heat = colormaps.apply_colormap(above / above.max().clamp_min(1e-6), colormaps.ColormapOptions("turbo"))
+    composited = torch.where(rel > 0.5, heat, rgb.to(heat))
+    return {"relevancy": rel, "relevancy_composited": composited}
