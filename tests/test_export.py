@@ -31,6 +31,9 @@ def test_generic_model_export_by_output_name(nerfacto_run, tmp_path):
     assert loaded.default_set.name == "rgb" and loaded.default_set.dim == 3
     assert loaded.camera_to_worlds.shape == (loaded.num_frames, 4, 4)
     assert loaded.metadata["downscale"] == 4
+    assert loaded.metadata["source_image_size"] == [96, 128]
+    assert np.asarray(loaded.metadata["dataparser_transform"]).shape == (3, 4)
+    assert loaded.metadata["images_dir"] == str((scene_dir / "images").resolve())
     assert stats.frames == loaded.num_frames and "render_features" in stats.stages and "global" in stats.stages
 
 
@@ -41,18 +44,24 @@ def test_export_resume_equals_uninterrupted(nerfacto_run, tmp_path, monkeypatch)
     from vqff_ns.export import exporter
 
     original = exporter.FieldFrameSource.__call__
+    rendered = []
 
     def crash_on_frame_7(self, i):
         if i == 7:
             raise KeyboardInterrupt
         return original(self, i)
 
+    def counting(self, i):
+        rendered.append(i)
+        return original(self, i)
+
     monkeypatch.setattr(exporter.FieldFrameSource, "__call__", crash_on_frame_7)
     with pytest.raises(KeyboardInterrupt):
         export(export_config(load_config, tmp_path / "resumed.vqff"), progress=False)
     assert not (tmp_path / "resumed.vqff").exists()
-    monkeypatch.setattr(exporter.FieldFrameSource, "__call__", original)
+    monkeypatch.setattr(exporter.FieldFrameSource, "__call__", counting)
     export(export_config(load_config, tmp_path / "resumed.vqff", resume=True), progress=False)
+    assert min(rendered) == 5  # batch 0 (frames 0-4) was finished before the crash and is not rendered again
     a, b = VQFeatureField.load(tmp_path / "full.vqff"), VQFeatureField.load(tmp_path / "resumed.vqff")
     np.testing.assert_array_equal(a.labels, b.labels)
     np.testing.assert_array_equal(a.default_set.tables, b.default_set.tables)

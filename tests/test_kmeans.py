@@ -37,6 +37,9 @@ def test_deterministic_under_seed():
     a = spherical_kmeans(x, 8, KMeansConfig(seed=3))
     b = spherical_kmeans(x, 8, KMeansConfig(seed=3))
     assert torch.equal(a.assignments, b.assignments) and torch.equal(a.codebook, b.codebook)
+    c = spherical_kmeans(x, 8, KMeansConfig(seed=4, max_iters=0))
+    d = spherical_kmeans(x, 8, KMeansConfig(seed=3, max_iters=0))
+    assert not torch.equal(c.codebook, d.codebook)  # the seed is used
 
 
 def test_round_trip_and_consistency():
@@ -79,6 +82,25 @@ def test_duplicates_and_k_equals_n_leave_no_empty_cluster():
     full = spherical_kmeans(y, 12)
     assert len(torch.unique(full.assignments)) == 12
     assert torch.allclose(full.objective, torch.ones(1), atol=1e-5)
+
+
+def test_empty_clusters_are_reseeded_onto_worst_fit_points():
+    from vqff_ns.quantize.kmeans import _reseed_empty
+
+    x = normalize(torch.randn(1, 30, 8, generator=torch.Generator().manual_seed(2)))
+    centres = x[:, :4].clone()
+    centres[0, 3] = centres[0, 0]  # a duplicate centre: it wins no points and is empty
+    idx, best = assign(x, centres)
+    counts = torch.bincount(idx[0], minlength=4)[None]
+    assert counts[0, 3] == 0
+    _reseed_empty(centres, counts, x, best)
+    worst = int(best[0].argmin())
+    assert torch.equal(centres[0, 3], x[0, worst])  # moved onto the input its centre fits worst
+    assert len(torch.unique(assign(x, centres)[0])) == 4
+    # And through the public function: k-means on duplicated points with random seeding ends with no empty cluster.
+    dup = normalize(torch.randn(1, 6, 8, generator=torch.Generator().manual_seed(3))).repeat(1, 5, 1)
+    result = spherical_kmeans(dup, 6, KMeansConfig(init="random", seed=0))
+    assert len(torch.unique(result.assignments)) == 6
 
 
 def test_chunked_assignment_equals_unchunked():

@@ -2,6 +2,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from vqff_ns import VQFeatureField
 from vqff_ns.vqff import FORMAT_VERSION, FeatureSet, VQFFFormatError, smallest_uint_dtype
@@ -55,12 +56,51 @@ def test_atomic_write_leaves_no_temp_files(small_vqff, tmp_path):
     assert not (tmp_path / "small.vqff.parts").exists()  # shards removed after finalize
 
 
-def test_file_is_safetensors_without_pickle(small_vqff):
+def test_file_is_safetensors_and_loads_without_unpickling(small_vqff, monkeypatch):
+    import pickle
+
     _, path, _ = small_vqff
     raw = path.read_bytes()
     header = json.loads(raw[8 : 8 + int.from_bytes(raw[:8], "little")])
     assert json.loads(header["__metadata__"]["vqff"])["version"] == FORMAT_VERSION
-    assert b"\x80\x04\x95" not in raw[:64]  # no pickle protocol-4 opcode at the start
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("loading a .vqff must not unpickle")
+
+    monkeypatch.setattr(pickle, "loads", forbidden)
+    monkeypatch.setattr(pickle, "load", forbidden)
+    monkeypatch.setattr(pickle, "Unpickler", forbidden)
+    monkeypatch.setattr(np, "load", forbidden)
+    assert VQFeatureField.load(path).num_frames == 6
+
+
+def test_failed_write_keeps_the_old_file(small_vqff, tmp_path, monkeypatch):
+    import os
+
+    vqff, path, _ = small_vqff
+    before = path.read_bytes()
+
+    def broken_replace(src, dst):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(os, "replace", broken_replace)
+    with pytest.raises(OSError, match="disk full"):
+        vqff.save(path)
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in path.parent.iterdir() if p.name.startswith(".")) == []
+
+
+def test_saved_file_mode_follows_umask(small_vqff, tmp_path):
+    import os
+    import stat
+
+    vqff, _, _ = small_vqff
+    umask = os.umask(0o022)
+    try:
+        out = vqff.save(tmp_path / "mode.vqff")
+    finally:
+        os.umask(umask)
+    assert stat.S_IMODE(out.stat().st_mode) == 0o644
 
 
 def test_truncated_file(small_vqff, tmp_path):
@@ -143,6 +183,57 @@ def test_mismatched_names_and_shapes(small_vqff, tmp_path):
             {"x": FeatureSet("x", fs.codebook, fs.scale_offsets, fs.tables, [0.0])},
             vqff.frame_names,
         )
+
+
+def test_malformed_metadata_is_a_format_error(small_vqff, tmp_path):
+    _, path, _ = small_vqff
+    for change in (
+        lambda m: m["feature_sets"][0].update(scales=3),
+        lambda m: m.update(feature_sets={"clip": {}}),
+        lambda m: m.update(frame_names="frame_000"),
+    ):
+        bad = tmp_path / "meta.vqff"
+        _rewrite_metadata(path, bad, change)
+        with pytest.raises(VQFFFormatError, match="metadata"):
+            VQFeatureField.load(bad)
+
+
+def test_inconsistent_counts_and_negative_labels(small_vqff):
+    vqff, _, _ = small_vqff
+    counts = vqff.superpixel_counts.copy()
+    counts[0, 0] += 1
+    with pytest.raises(VQFFFormatError, match="add up"):
+        VQFeatureField(vqff.labels, counts, vqff.feature_sets, vqff.frame_names)
+    labels = vqff.labels.astype(np.int32)
+    labels[0, 0, 0] = -1
+    with pytest.raises(VQFFFormatError, match="labels span"):
+        VQFeatureField(labels, vqff.superpixel_counts, vqff.feature_sets, vqff.frame_names)
+
+
+def test_several_feature_sets_round_trip(blocky_frame, tmp_path):
+    from vqff_ns.quantize.quantizer import FeatureSetInfo, FrameInput, QuantizerConfig, quantize_frames
+    from vqff_ns.quantize.superpixels import SuperpixelConfig
+
+    image, _, _, features = blocky_frame
+    frames = [
+        FrameInput(
+            f"f{i}", image, {"clip": torch.from_numpy(features), "dino": torch.from_numpy(features[:1, ..., :8].copy())}
+        )
+        for i in range(3)
+    ]
+    sets = {"clip": FeatureSetInfo([0.0, 0.5], {"type": "open_clip"}), "dino": FeatureSetInfo([0.0])}
+    config = QuantizerConfig(superpixels=SuperpixelConfig(32), batch_size=2)
+    vqff = quantize_frames(lambda i: frames[i], 3, sets, config, tmp_path / "two.vqff", progress=False)
+    loaded = VQFeatureField.load(tmp_path / "two.vqff")
+    assert list(loaded.feature_sets) == ["clip", "dino"] and loaded.num_scales == 2
+    assert loaded.feature_set("dino").num_scales == 1 and loaded.feature_set("dino").dim == 8
+    assert loaded.feature_set("clip").encoder == {"type": "open_clip"} and loaded.feature_set("dino").encoder is None
+    assert loaded.decode(2, 0, feature_set="dino").shape == (48, 64, 8)
+    np.testing.assert_array_equal(loaded.feature_set("dino").tables, vqff.feature_set("dino").tables)
+    with pytest.raises(ValueError, match="expected"):
+        quantize_frames(lambda i: frames[i], 3, {"clip": sets["clip"]}, config, tmp_path / "x.vqff", progress=False)
+    with pytest.raises(ValueError, match="no '/'"):
+        quantize_frames(lambda i: frames[i], 3, {"a/b": sets["clip"]}, config, tmp_path / "x.vqff", progress=False)
 
 
 def test_lookup_errors(small_vqff):

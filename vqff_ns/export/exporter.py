@@ -142,6 +142,23 @@ class FieldFrameSource:
     def num_frames(self) -> int:
         return len(self.frame_names)
 
+    def dataset_metadata(self) -> dict[str, Any]:
+        """What lifting needs to map frames back to the dataset: folder, source size, nerfstudio's pose transform."""
+        outputs = self.pipeline.datamanager.train_dataparser_outputs
+        parents = {p.parent for p in self.image_paths}
+        meta: dict[str, Any] = {
+            "source_image_size": [
+                int(round(float(self.cameras.height[0]) * self.config.downscale)),
+                int(round(float(self.cameras.width[0]) * self.config.downscale)),
+            ],
+            # Poses in the file are in nerfstudio's normalized frame; these map them back to the dataset's.
+            "dataparser_transform": outputs.dataparser_transform.cpu().numpy().tolist(),
+            "dataparser_scale": float(outputs.dataparser_scale),
+        }
+        if len(parents) == 1 and self.frame_names == [p.stem for p in self.image_paths]:
+            meta["images_dir"] = str(next(iter(parents)).resolve())
+        return meta
+
     # ------------------------------------------------------------------ feature sets
     def _feature_sets(self) -> dict[str, FeatureSetInfo]:
         model, cfg = self.model, self.config
@@ -234,6 +251,7 @@ def export_pipeline(pipeline, config: ExportConfig, progress: bool = True, job: 
         config.quantizer,
         config.output,
         metadata={
+            **source.dataset_metadata(),
             "source": "ns-vqff export",
             "load_config": str(Path(config.load_config).resolve()),
             "method": type(pipeline.model).__name__,

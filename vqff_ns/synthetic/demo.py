@@ -99,8 +99,11 @@ def run_demo(
         gt = scene.instance_ids_at_feature_resolution(i) == target
         original = source.features(i)
         _, _, rel = dense_query(original, positive, negatives)
+        # Each method is scored on the frames where the object is or where that method claims it (no shared filter
+        # that would hide one method's false positives).
         if gt.any() or result.mask_area[i] > 0:
             ious.append(mask_iou(result.mask(i), gt))
+        if gt.any() or (rel > threshold).any():
             ious_dense.append(mask_iou(rel > threshold, gt))
         cosines.append(
             float(
