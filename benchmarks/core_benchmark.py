@@ -35,6 +35,7 @@ from vqff_ns.quantize.superpixels import SuperpixelConfig, patch_size_for_segmen
 from vqff_ns.query.masks import QueryEngine
 from vqff_ns.query.relevancy import relevancy
 from vqff_ns.synthetic import SyntheticScene, SyntheticSceneConfig
+from vqff_ns.vqff import write_atomic
 
 # noise_std is per component: 0.4 / sqrt(512) gives noise of norm 0.4 (per-pixel cosine ~0.93 to the clean map),
 # the same relative level as the scene's default at D = 64.
@@ -100,20 +101,34 @@ class StreamedScene:
         return FrameInput(self.scene.frame_names[i], frame.image, {"clip": x}, self.scene.camera_to_world(i))
 
 
-def fidelity(vqff: VQFeatureField, originals: dict[int, np.ndarray]) -> dict[str, list[float]]:
-    """Per-scale mean cosine of decoded vs original, and of the spherical-mean reference vs original."""
-    ours, reference = [], []
-    for m in range(vqff.num_scales):
-        o_m, r_m = [], []
-        for i, feats in originals.items():
-            orig = normalize(torch.from_numpy(feats[m].astype(np.float32)))
-            dec = torch.from_numpy(vqff.decode(i, m))
-            o_m.append(float((normalize(dec) * orig).sum(-1).mean()))
-            mean = normalize(orig.reshape(-1, orig.shape[-1]).sum(0))
-            r_m.append(float((orig @ mean).mean()))
-        ours.append(statistics.fmean(o_m))
-        reference.append(statistics.fmean(r_m))
-    return {"vqff": ours, "reference_spherical_mean": reference}
+class Fidelity:
+    """Per-scale mean cosine of decoded vs original maps (and of the paper's reference, each map's own spherical
+    mean), scored batch by batch from the batch's codebooks, so sampled maps are dropped as soon as they are used."""
+
+    def __init__(self, num_scales: int) -> None:
+        self.ours: list[list[float]] = [[] for _ in range(num_scales)]
+        self.reference: list[list[float]] = [[] for _ in range(num_scales)]
+
+    def add_batch(self, batch, names: list[str], originals: dict[int, np.ndarray]) -> None:
+        for b, name in enumerate(batch.frame_names):
+            i = names.index(name)
+            if i not in originals:
+                continue
+            feats = originals.pop(i)
+            labels = batch.labels[b].astype(np.int64)
+            for m in range(feats.shape[0]):
+                orig = normalize(torch.from_numpy(feats[m].astype(np.float32)))
+                codes = batch.tables["clip"][b, m].astype(np.int64)[labels]
+                dec = normalize(torch.from_numpy(batch.codebooks["clip"][m][codes].astype(np.float32)))
+                self.ours[m].append(float((dec * orig).sum(-1).mean()))
+                mean = normalize(orig.reshape(-1, orig.shape[-1]).sum(0))
+                self.reference[m].append(float((orig @ mean).mean()))
+
+    def report(self) -> dict[str, list[float]]:
+        return {
+            "vqff": [statistics.fmean(v) for v in self.ours],
+            "reference_spherical_mean": [statistics.fmean(v) for v in self.reference],
+        }
 
 
 def generic_negatives(scene: SyntheticScene, count: int = 4) -> np.ndarray:
@@ -138,19 +153,21 @@ def vqff_ious(vqff: VQFeatureField, scene: SyntheticScene, threshold: float) -> 
     return {p: statistics.fmean(v) for p, v in ious.items()}
 
 
-def query_timings(vqff: VQFeatureField, scene: SyntheticScene, device: str, repeats: int) -> dict[str, float]:
+def query_timings(
+    vqff: VQFeatureField, scene: SyntheticScene, device: str, repeats: int, threshold: float
+) -> dict[str, float]:
     t = time.perf_counter()
     engine = QueryEngine(vqff, device=device)
     sync(device)
     build = time.perf_counter() - t
     k = 2
     pos, neg = scene.embeddings[k], np.delete(scene.embeddings, k, axis=0)
-    engine.query(pos, neg)  # warm-up
+    engine.query(pos, neg, threshold=threshold)  # warm-up
     scores, with_masks = [], []
     for _ in range(repeats):
         sync(device)
         t = time.perf_counter()
-        result = engine.query(pos, neg)
+        result = engine.query(pos, neg, threshold=threshold)
         scores.append(time.perf_counter() - t)
         t = time.perf_counter()
         for i in range(result.num_frames):
@@ -166,10 +183,14 @@ def query_timings(vqff: VQFeatureField, scene: SyntheticScene, device: str, repe
 def run_one(scene: SyntheticScene, config: QuantizerConfig, out: Path, args, sampled: set[int]):
     stream = StreamedScene(scene, args.device, sampled, args.threshold, args.feature_device)
     stages: dict[str, float] = {}
+    fid = Fidelity(scene.config.num_scales)
+    batch_sizes: list[int] = []
 
     def on_batch(_: int, batch) -> None:
         for key, value in batch.timings.items():
             stages[key] = stages.get(key, 0.0) + value
+        fid.add_batch(batch, scene.frame_names, stream.originals)
+        batch_sizes.append(int(batch.codebooks["clip"].shape[1]))
 
     if args.device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
@@ -187,7 +208,8 @@ def run_one(scene: SyntheticScene, config: QuantizerConfig, out: Path, args, sam
     stages["source"] = stages.get("source", 0.0) - stream.generate_seconds - stream.dense_seconds
     stages["generate_scene"] = stream.generate_seconds
     peak = torch.cuda.max_memory_allocated() / 2**30 if args.device.startswith("cuda") else None
-    return vqff, stream, {"total_s": total, "stages_s": stages, "peak_gpu_gib": peak}
+    timing = {"total_s": total, "stages_s": stages, "peak_gpu_gib": peak, "codebook_size_per_batch": batch_sizes}
+    return vqff, stream, fid.report(), timing
 
 
 def main() -> None:
@@ -233,9 +255,9 @@ def main() -> None:
         batch_size=args.batch_size,
         device=args.device,
     )
-    vqff, stream, timing = run_one(scene, sp_config, args.workdir / f"core_{args.preset}.vqff", args, sampled)
+    vqff, stream, fid, timing = run_one(scene, sp_config, args.workdir / f"core_{args.preset}.vqff", args, sampled)
     report["quantize"] = {**timing, "seconds_per_frame": timing["total_s"] / n}
-    report["fidelity"] = {"superpixel": fidelity(vqff, stream.originals)}
+    report["fidelity"] = {"superpixel": fid}
     report["iou"] = {
         "vqff_superpixel": vqff_ious(vqff, scene, args.threshold),
         "uncompressed": {p: statistics.fmean(v) for p, v in stream.dense_ious.items()},
@@ -255,30 +277,37 @@ def main() -> None:
         "codebook_size": fs["codebook_size"],
         "index_bits": fs["index_bits"],
     }
-    report["query"] = {dev: query_timings(vqff, scene, dev, args.repeats) for dev in args.query_devices}
+    report["query"] = {dev: query_timings(vqff, scene, dev, args.repeats, args.threshold) for dev in args.query_devices}
 
     if not args.skip_patch:
+        # Equal codebook size: both quantizers get the same fixed K per batch and scale (the superpixel run's first
+        # batch K), and the patch grid is matched to the number of superpixels actually made.
+        k = timing["codebook_size_per_batch"][0]
         segments = float((vqff.superpixel_counts > 0).sum(axis=1).mean())
         patch = patch_size_for_segments(*vqff.image_size, int(segments))
-        patch_config = QuantizerConfig(
-            local_quantizer="patch", patch_size=patch, alpha=args.alpha, batch_size=args.batch_size, device=args.device
-        )
-        pvqff, pstream, ptiming = run_one(
-            scene, patch_config, args.workdir / f"core_{args.preset}_patch.vqff", args, sampled
-        )
-        report["fidelity"]["patch"] = fidelity(pvqff, pstream.originals)
-        report["iou"]["vqff_patch"] = vqff_ious(pvqff, scene, args.threshold)
-        report["patch_vs_superpixel"] = {
+        common = dict(alpha=args.alpha, codebook_size=k, batch_size=args.batch_size, device=args.device)
+        equal = {}
+        for name, config in (
+            ("superpixel", QuantizerConfig(superpixels=SuperpixelConfig(args.n_superpixels), **common)),
+            ("patch", QuantizerConfig(local_quantizer="patch", patch_size=patch, **common)),
+        ):
+            out = args.workdir / f"core_{args.preset}_{name}_k{k}.vqff"
+            qv, _, qfid, _ = run_one(scene, config, out, args, sampled)
+            equal[name] = {
+                "fidelity": qfid,
+                "iou": vqff_ious(qv, scene, args.threshold),
+                "codebook_size": qv.default_set.codebook_size,
+            }
+        report["patch_vs_superpixel_equal_codebook"] = {
+            "codebook_size_per_batch_and_scale": k,
             "patch_size": patch,
             "mean_superpixels_per_frame": segments,
-            "codebook_size_superpixel": vqff.default_set.codebook_size,
-            "codebook_size_patch": pvqff.default_set.codebook_size,
+            **equal,
         }
 
     text = json.dumps(report, indent=2)
     if args.output:
-        args.output.parent.mkdir(parents=True, exist_ok=True)
-        args.output.write_text(text)
+        write_atomic(args.output, text.encode())
     print(text)
 
 
