@@ -7,6 +7,8 @@ STAMP := $(VENV)/.vqff-installed
 .PHONY: setup demo test lint clean
 
 $(STAMP): pyproject.toml
+	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), sys.version' 2>/dev/null || \
+		{ echo "vqff_ns needs Python >= 3.11 (found $(PYTHON)); set PYTHON=/path/to/python3.11"; exit 1; }
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	# torch first: the only torch/torchvision pair that works with nerfstudio here (see docs/architecture.md).
