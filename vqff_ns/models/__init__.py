@@ -1,0 +1,1 @@
+"""Feature-field models: ``lerf`` (vqff-lerf, nerfacto + LERF language field). Submodules are imported directly."""

@@ -1,0 +1,291 @@
+"""vqff-lerf benchmark on the synthetic scene: training speed, memory, fidelity, and multi-scale rendering for export.
+
+Trains vqff-lerf on the scene's ground-truth multi-scale features (precomputed teacher) and reports (JSON to
+--output, a Markdown summary to stdout):
+
+  * training: iterations/s (median iteration and overall, setup excluded), peak GPU memory;
+  * fidelity: mean cosine of rendered vs ground-truth features on held-out views, per stored scale, next to
+    chance (the same renders against the ground truth with shuffled pixels);
+  * export rendering: ms per frame for 30 scales (``model.default_feature_scales()``) with the amortized
+    ``render_feature_scales`` (density and hash grids once, the CLIP head per scale) vs one full render per scale
+    (``render_feature_scales_naive``), their speedup, and the largest difference between the two.
+
+    python benchmarks/lerf_benchmark.py --preset tiny --device cpu --output bench_out/lerf_tiny.json
+    python benchmarks/lerf_benchmark.py --preset gpu --device cuda --output bench_out/lerf_gpu.json
+
+The scene is written to --scene-dir (reused when it exists with the same settings). Nothing is downloaded: the
+teacher is the scene's ground truth, DINO (when on) a random-init ViT.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from vqff_ns.synthetic import SyntheticScene, SyntheticSceneConfig
+
+# Small nerfacto + language field for a CPU check of the script (a few minutes on 2 cores).
+TINY_MODEL = dict(
+    log2_hashmap_size=14,
+    num_levels=8,
+    max_res=256,
+    num_proposal_samples_per_ray=(64, 32),
+    num_nerf_samples_per_ray=24,
+    proposal_net_args_list=[
+        {"hidden_dim": 16, "log2_hashmap_size": 12, "num_levels": 4, "max_res": 64, "use_linear": False},
+        {"hidden_dim": 16, "log2_hashmap_size": 12, "num_levels": 4, "max_res": 128, "use_linear": False},
+    ],
+    language_grid_levels=(6,),
+    language_grid_resolutions=((16, 128),),
+    language_grid_log2_hashmap_sizes=(14,),
+    language_features_per_level=4,
+    clip_hidden_dim=64,
+    clip_num_hidden_layers=2,
+    dino_hidden_dim=32,
+    num_language_samples=12,
+    eval_num_rays_per_chunk=4096,
+)
+
+PRESETS = {
+    # CPU check of the script: the CI-sized scene, tiny model.
+    "tiny": dict(
+        scene=dict(num_frames=12, image_height=96, image_width=128, num_scales=4, feature_dim=64),
+        model=TINY_MODEL,
+        iterations=100,
+        rays=512,
+        dino=False,
+        repeats=1,
+    ),
+    # GPU run: LERF's model settings (vqff-lerf default), 512-d features at 8 scales on 60-by-80 maps of
+    # 240x320 images, a random ViT-S/8 as DINO teacher.
+    "gpu": dict(
+        scene=dict(
+            num_frames=60,
+            image_height=240,
+            image_width=320,
+            feature_downscale=4,
+            num_scales=8,
+            feature_dim=512,
+            noise_std=0.4 / 512**0.5,
+        ),
+        model=dict(eval_num_rays_per_chunk=1 << 15),
+        iterations=1000,
+        rays=4096,
+        dino=True,
+        repeats=3,
+    ),
+}
+
+
+def sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def write_scene(scene_dir: Path, scene_config: dict) -> Path:
+    """Writes the scene (with ground-truth features) unless ``scene_dir`` already holds one with these settings."""
+    marker = scene_dir / "benchmark_scene.json"
+    if marker.is_file() and json.loads(marker.read_text()) == scene_config:
+        return scene_dir
+    t = time.perf_counter()
+    SyntheticScene(SyntheticSceneConfig(**scene_config)).write(scene_dir, write_features=True)
+    marker.write_text(json.dumps(scene_config))
+    print(f"wrote the scene to {scene_dir} in {time.perf_counter() - t:.1f} s", file=sys.stderr)
+    return scene_dir
+
+
+def trainer_config(args, preset: dict, scene_dir: Path, output_dir: Path):
+    from vqff_ns.configs.methods import make_vqff_lerf_method
+    from vqff_ns.encoders import DINOEncoderConfig
+
+    config = make_vqff_lerf_method("default").config
+    config.output_dir = output_dir
+    config.machine.device_type = "cuda" if args.device.startswith("cuda") else "cpu"
+    config.vis = "tensorboard"
+    config.logging.local_writer.enable = False
+    config.max_num_iterations = args.iterations or preset["iterations"]
+    config.steps_per_eval_batch = config.steps_per_eval_image = config.steps_per_eval_all_images = 10**9
+    config.steps_per_save = 10**9
+    datamanager = config.pipeline.datamanager
+    datamanager.data = scene_dir
+    datamanager.train_num_rays_per_batch = args.rays or preset["rays"]
+    datamanager.teacher = "precomputed"
+    datamanager.cache_dir = output_dir / "cache"
+    datamanager.use_dino = preset["dino"] if args.dino is None else args.dino
+    datamanager.dino = DINOEncoderConfig(model_name="vit_small_patch8_224_dino", pretrained=False)
+    for key, value in preset["model"].items():
+        setattr(config.pipeline.model, key, value)
+    config.pipeline.model.camera_optimizer.mode = "off"  # exact synthetic poses
+    return config
+
+
+class IterationTimer:
+    """Wraps ``trainer.train_iteration`` to time every iteration (synchronized on CUDA)."""
+
+    def __init__(self, trainer, device: str) -> None:
+        self.durations: list[float] = []
+        inner = trainer.train_iteration
+
+        def timed(step: int):
+            sync(device)
+            t = time.perf_counter()
+            out = inner(step)
+            sync(device)
+            self.durations.append(time.perf_counter() - t)
+            return out
+
+        trainer.train_iteration = timed
+
+
+def held_out_fidelity(model, datamanager, scene_dir: Path, downscale: int) -> dict:
+    """Cosine of rendered vs ground-truth features on the eval split, per stored scale, and chance."""
+    scales = json.loads((scene_dir / "scene.json").read_text())["scales"]
+    dataset = datamanager.eval_dataset
+    generator = torch.Generator().manual_seed(0)
+    per_scale, chance = [], []
+    for i in range(len(dataset)):
+        camera = dataset.cameras[i : i + 1]
+        if downscale > 1:
+            camera.rescale_output_resolution(1.0 / downscale)
+        rendered = model.render_feature_scales(camera.to(model.device), scales).float().cpu()
+        gt = np.load(scene_dir / "features" / f"{Path(dataset.image_filenames[i]).stem}.npy").astype(np.float32)
+        gt = F.normalize(torch.from_numpy(gt), dim=-1)
+        if gt.shape != rendered.shape:
+            raise RuntimeError(f"rendered {tuple(rendered.shape)} vs ground truth {tuple(gt.shape)}")
+        per_scale.append(F.cosine_similarity(rendered, gt, dim=-1).mean(dim=(1, 2)))
+        m, h, w, d = gt.shape
+        shuffled = gt.reshape(m, h * w, d)[:, torch.randperm(h * w, generator=generator)].view_as(gt)
+        chance.append(F.cosine_similarity(rendered, shuffled, dim=-1).mean().item())
+    per_scale_mean = torch.stack(per_scale).mean(dim=0)
+    return {
+        "views": len(dataset),
+        "scales": scales,
+        "cosine_per_scale": per_scale_mean.tolist(),
+        "cosine_mean": float(per_scale_mean.mean()),
+        "chance_mean": float(np.mean(chance)),
+    }
+
+
+def time_rendering(model, camera, scales: list[float], device: str, repeats: int) -> dict:
+    """ms per frame, amortized vs naive, for ``scales``; plus their largest difference and peak memory."""
+    camera = camera.to(model.device)
+    results = {}
+    outputs = {}
+    for name, render in (("amortized", model.render_feature_scales), ("naive", model.render_feature_scales_naive)):
+        render(camera, scales[:2])  # warm up
+        if device.startswith("cuda"):
+            torch.cuda.reset_peak_memory_stats()
+        times = []
+        for _ in range(repeats):
+            sync(device)
+            t = time.perf_counter()
+            out = render(camera, scales)
+            sync(device)
+            times.append(time.perf_counter() - t)
+        outputs[name] = out
+        results[f"{name}_ms_per_frame"] = 1e3 * min(times)
+        if device.startswith("cuda"):
+            results[f"{name}_peak_gpu_mb"] = torch.cuda.max_memory_allocated() / 2**20
+    results["speedup"] = results["naive_ms_per_frame"] / results["amortized_ms_per_frame"]
+    results["max_abs_diff"] = float((outputs["amortized"] - outputs["naive"]).abs().max())
+    results["num_scales"] = len(scales)
+    results["resolution"] = [int(camera.height[0, 0]), int(camera.width[0, 0])]
+    results["rays_per_chunk"] = model.config.eval_num_rays_per_chunk
+    return results
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="tiny")
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--iterations", type=int, default=None, help="training iterations (default: the preset's)")
+    parser.add_argument("--rays", type=int, default=None, help="rays per batch (default: the preset's)")
+    parser.add_argument("--dino", action=argparse.BooleanOptionalAction, default=None, help="train the DINO head")
+    parser.add_argument("--render-downscale", type=int, default=1, help="render timing at 1/N of the image size")
+    parser.add_argument("--repeats", type=int, default=None, help="timed repeats of each render (best is kept)")
+    parser.add_argument("--scene-dir", type=Path, default=Path("bench_out/lerf_scene"))
+    parser.add_argument("--work-dir", type=Path, default=Path("bench_out/lerf_runs"))
+    parser.add_argument("--output", type=Path, default=None)
+    args = parser.parse_args()
+    preset = PRESETS[args.preset]
+    device = args.device
+
+    from nerfstudio.engine.trainer import Trainer
+
+    scene_dir = write_scene(args.scene_dir / args.preset, preset["scene"])
+    config = trainer_config(args, preset, scene_dir, args.work_dir / args.preset)
+    torch.manual_seed(0)
+    t = time.perf_counter()
+    trainer = Trainer(config)
+    trainer.setup()
+    setup_s = time.perf_counter() - t
+    timer = IterationTimer(trainer, device)
+    if device.startswith("cuda"):
+        torch.cuda.reset_peak_memory_stats()
+    t = time.perf_counter()
+    trainer.train()
+    train_s = time.perf_counter() - t
+    peak_train_mb = torch.cuda.max_memory_allocated() / 2**20 if device.startswith("cuda") else None
+
+    model = trainer.pipeline.model
+    datamanager = trainer.pipeline.datamanager
+    steady = timer.durations[min(10, len(timer.durations) // 2) :]
+    report = {
+        "preset": args.preset,
+        "device": torch.cuda.get_device_name() if device.startswith("cuda") else platform.processor() or "cpu",
+        "torch": torch.__version__,
+        "implementation": model.config.implementation,
+        "scene": preset["scene"],
+        "training": {
+            "iterations": len(timer.durations),
+            "rays_per_batch": datamanager.config.train_num_rays_per_batch,
+            "dino": datamanager.config.use_dino,
+            "setup_s": setup_s,
+            "train_s": train_s,
+            "iterations_per_s": len(timer.durations) / sum(timer.durations),
+            "iterations_per_s_median": 1.0 / statistics.median(steady),
+            "peak_gpu_mb": peak_train_mb,
+        },
+        "fidelity_held_out": held_out_fidelity(
+            model, datamanager, scene_dir, preset["scene"].get("feature_downscale", 1)
+        ),
+    }
+    camera = datamanager.eval_dataset.cameras[0:1]
+    if args.render_downscale > 1:
+        camera.rescale_output_resolution(1.0 / args.render_downscale)
+    report["render_30_scales"] = time_rendering(
+        model, camera, model.default_feature_scales(), device, args.repeats or preset["repeats"]
+    )
+
+    if args.output is not None:
+        args.output.parent.mkdir(parents=True, exist_ok=True)
+        args.output.write_text(json.dumps(report, indent=2))
+    tr, fi, re = report["training"], report["fidelity_held_out"], report["render_30_scales"]
+    peak = "n/a" if tr["peak_gpu_mb"] is None else f"{tr['peak_gpu_mb']:.0f} MB"
+    print(f"## vqff-lerf benchmark ({args.preset}, {report['device']}, {report['implementation']} hash grids)\n")
+    print("| metric | value |\n|---|---|")
+    print(f"| training | {tr['iterations']} it x {tr['rays_per_batch']} rays, dino {tr['dino']} |")
+    print(f"| iterations/s (overall / median) | {tr['iterations_per_s']:.2f} / {tr['iterations_per_s_median']:.2f} |")
+    print(f"| peak GPU memory (training) | {peak} |")
+    print(f"| held-out cosine vs GT (mean over {len(fi['scales'])} scales) | {fi['cosine_mean']:.3f} |")
+    print(f"| held-out chance (shuffled GT) | {fi['chance_mean']:.3f} |")
+    print(f"| cosine per scale | {', '.join(f'{c:.3f}' for c in fi['cosine_per_scale'])} |")
+    res = "x".join(map(str, re["resolution"]))
+    print(f"| render {re['num_scales']} scales at {res}: amortized | {re['amortized_ms_per_frame']:.1f} ms/frame |")
+    print(
+        f"| render {re['num_scales']} scales at {res}: one render per scale | {re['naive_ms_per_frame']:.1f} ms/frame |"
+    )
+    print(f"| speedup | {re['speedup']:.1f}x (max abs diff {re['max_abs_diff']:.1e}) |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,599 @@
+"""vqff-lerf: nerfacto plus LERF's language field, with amortized multi-scale rendering for export.
+
+The RGB/density part is nerfacto, untouched. The language branch (``vqff_ns.fields.lerf_field``) is rendered with
+the weights of nerfacto's final samples (detached, so language losses do not move geometry), restricted to the
+``num_language_samples`` heaviest samples of each ray (LERF: 24).
+
+Scales: a sample is conditioned on one scalar scale in world units. In training it comes from the ray metadata the
+datamanager writes (``clip_scale + clip_scale_per_distance * distance``: a CLIP tile's extent at the sample's
+depth, or a precomputed map's scale value); for rendering it is given. LERF renders and queries 30 scales from 0 to
+1.5 (:meth:`VQFFLerfModel.default_feature_scales`).
+
+Export reads the field through :meth:`VQFFLerfModel.render_feature_scales`, which samples density and hash-grid
+features once per ray and runs only the scale-conditioned CLIP head per scale, and the encoder spec through
+:meth:`VQFFLerfModel.feature_encoder_spec`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, NamedTuple
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from jaxtyping import Float
+from nerfstudio.cameras.cameras import Cameras
+from nerfstudio.cameras.rays import RayBundle, RaySamples
+from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
+from nerfstudio.utils.rich_utils import CONSOLE
+from torch import Tensor
+from torch.nn import Parameter
+
+from vqff_ns.data.datamanager import TEACHER_METADATA_KEY
+from vqff_ns.fields.lerf_field import VQFFLanguageField, resolve_implementation
+from vqff_ns.viewer.relevancy import PromptRelevancy, relevancy_images
+
+EXTRA_STATE_VERSION = 1
+"""Version of the teacher description stored in checkpoints (``get_extra_state``)."""
+
+
+@dataclass
+class VQFFLerfModelConfig(NerfactoModelConfig):
+    """nerfacto with LERF's hash-grid language field (CLIP head conditioned on scale, DINO head)."""
+
+    _target: type = field(default_factory=lambda: VQFFLerfModel)
+    """Model class to instantiate."""
+    implementation: Literal["auto", "tcnn", "torch"] = "auto"
+    """Hash grids and MLPs: auto uses tiny-cuda-nn when it is installed and the device is CUDA, else torch."""
+    clip_loss_weight: float = 0.1
+    """Weight of the Huber loss between rendered and teacher CLIP embeddings (LERF: 0.1)."""
+    clip_huber_delta: float = 1.25
+    """Delta of the CLIP Huber loss (LERF: 1.25)."""
+    dino_loss_weight: float = 1.0
+    """Weight of the MSE loss between rendered and teacher DINO features (LERF: 1.0)."""
+    num_language_samples: int = 24
+    """The language field is evaluated at this many samples of highest weight per ray (LERF: 24); 0: all."""
+    language_grid_levels: tuple[int, ...] = (12, 12)
+    """Levels of each language hash grid (LERF: two grids of 12)."""
+    language_grid_resolutions: tuple[tuple[int, int], ...] = ((16, 128), (128, 512))
+    """(coarsest, finest) resolution of each language hash grid."""
+    language_grid_log2_hashmap_sizes: tuple[int, ...] = (19, 19)
+    """log2 of the table size of each language hash grid."""
+    language_features_per_level: int = 8
+    """Features per level of the language hash grids (LERF: 8)."""
+    clip_hidden_dim: int = 256
+    """Width of the CLIP head (LERF: 256)."""
+    clip_num_hidden_layers: int = 4
+    """Hidden layers of the CLIP head (LERF: 4)."""
+    dino_hidden_dim: int = 256
+    """Width of the DINO head (LERF: 256)."""
+    dino_num_hidden_layers: int = 1
+    """Hidden layers of the DINO head (LERF: 1)."""
+    max_scale: float = 1.5
+    """Largest world scale rendered for export and relevancy with a CLIP-pyramid teacher (LERF: 1.5)."""
+    num_feature_scales: int = 30
+    """Number of scales of default_feature_scales(), used by export and the viewer's relevancy (LERF: 30)."""
+    eval_clip_scale: float | None = None
+    """Scale of the "clip" output in evaluation renders; None: the middle of the default feature scales."""
+    clip_dim: int | None = None
+    """CLIP dimension; None takes it from the teacher features (set it to check them)."""
+    dino_dim: int | None = None
+    """DINO dimension, 0 for no DINO head; None takes it from the teacher features."""
+
+
+class LanguageSamples(NamedTuple):
+    """The samples of a ray batch that the language field is evaluated at."""
+
+    positions: Float[Tensor, "R K 3"]
+    distances: Float[Tensor, "R K 1"]
+    weights: Float[Tensor, "R K 1"]
+
+
+class VQFFLerfModel(NerfactoModel):
+    """nerfacto + LERF language field; see the module docstring.
+
+    Attributes:
+        clip_encoder_spec: spec of the CLIP encoder of the teacher features, None for foreign precomputed features.
+        clip_dim: CLIP dimension D.
+        dino_dim: DINO dimension (0: no DINO head).
+        feature_scale_range: (lowest, highest) scale of :meth:`default_feature_scales`.
+    """
+
+    config: VQFFLerfModelConfig
+
+    def populate_modules(self) -> None:
+        teachers = (self.kwargs.get("metadata") or {}).get(TEACHER_METADATA_KEY) or {}
+        clip, dino = teachers.get("clip"), teachers.get("dino")
+        self.clip_dim = _resolve_dim("clip_dim", self.config.clip_dim, clip, required=True)
+        self.dino_dim = _resolve_dim("dino_dim", self.config.dino_dim, dino, required=False)
+        self.clip_encoder_spec: dict[str, Any] | None = None if clip is None else clip.get("encoder_spec")
+        self.dino_encoder_spec: dict[str, Any] | None = None if dino is None else dino.get("encoder_spec")
+        if clip is not None and clip.get("scale_space") == "world" and clip.get("scale_range") is not None:
+            lo, hi = clip["scale_range"]
+            self.feature_scale_range = (float(lo), float(hi))
+        else:
+            self.feature_scale_range = (0.0, float(self.config.max_scale))
+
+        implementation = resolve_implementation(self.config.implementation, self.kwargs.get("device"))
+        self.config = dataclasses.replace(self.config, implementation=implementation)
+        with _lazy_lpips():
+            super().populate_modules()
+
+        self.language_field = VQFFLanguageField(
+            self.scene_box.aabb,
+            clip_dim=self.clip_dim,
+            dino_dim=self.dino_dim,
+            grid_levels=self.config.language_grid_levels,
+            grid_resolutions=self.config.language_grid_resolutions,
+            grid_log2_hashmap_sizes=self.config.language_grid_log2_hashmap_sizes,
+            features_per_level=self.config.language_features_per_level,
+            clip_hidden_dim=self.config.clip_hidden_dim,
+            clip_num_hidden_layers=self.config.clip_num_hidden_layers,
+            dino_hidden_dim=self.config.dino_hidden_dim,
+            dino_num_hidden_layers=self.config.dino_num_hidden_layers,
+            spatial_distortion=self.field.spatial_distortion,
+            implementation=implementation,
+        )
+
+        # Viewer: a prompt box; relevancy is rendered as extra outputs while a prompt is set.
+        from nerfstudio.viewer.viewer_elements import ViewerText
+
+        self._prompt = PromptRelevancy(self.clip_encoder_spec)
+        self.relevancy_prompt = ViewerText(
+            "Relevancy prompt",
+            "",
+            cb_hook=self._on_prompt,
+            hint="Text query; shows the 'relevancy' and 'relevancy_composited' outputs",
+        )
+
+    # -- teacher description --------------------------------------------------------------------------------------
+
+    def feature_encoder_spec(self, feature: str = "clip") -> dict[str, Any] | None:
+        """Spec of the encoder whose features ``feature`` ("clip" or "dino") was trained on; None when unknown.
+
+        Rebuild the encoder (e.g. to embed text queries) with ``vqff_ns.encoders.build_encoder_from_spec(spec)``.
+        """
+        if feature == "clip":
+            return self.clip_encoder_spec
+        if feature == "dino":
+            return self.dino_encoder_spec
+        raise ValueError(f"unknown feature {feature!r}; vqff-lerf renders 'clip' and 'dino'")
+
+    def default_feature_scales(self) -> list[float]:
+        """LERF's scales for export and relevancy: ``num_feature_scales`` values evenly spaced over
+        ``feature_scale_range`` (0 to max_scale = 1.5 for a CLIP pyramid; the stored range for precomputed maps)."""
+        lo, hi = self.feature_scale_range
+        return np.linspace(lo, hi, self.config.num_feature_scales).tolist()
+
+    def export_feature_sets(self) -> dict[str, list[float] | None]:
+        """The feature sets export writes, with their scales (None: :meth:`default_feature_scales`): CLIP at LERF's
+        30 scales and, when the model has a DINO head, DINO at one scale (the paper quantizes both)."""
+        sets: dict[str, list[float] | None] = {"clip": None}
+        if self.dino_dim > 0:
+            sets["dino"] = [0.0]
+        return sets
+
+    def get_extra_state(self) -> str:
+        """The teacher description, saved in checkpoints so that a loaded model knows its encoder."""
+        return json.dumps(
+            {
+                "version": EXTRA_STATE_VERSION,
+                "clip_dim": self.clip_dim,
+                "dino_dim": self.dino_dim,
+                "clip_encoder_spec": self.clip_encoder_spec,
+                "dino_encoder_spec": self.dino_encoder_spec,
+                "feature_scale_range": list(self.feature_scale_range),
+            }
+        )
+
+    def set_extra_state(self, state: Any) -> None:
+        data = json.loads(state) if isinstance(state, str) else dict(state)
+        dims = {"clip_dim": self.clip_dim, "dino_dim": self.dino_dim}
+        for name, built in dims.items():
+            if int(data.get(name, built)) != built:
+                raise ValueError(
+                    f"the checkpoint's language field has {name}={data[name]}, but this model was built with "
+                    f"{name}={built} from the current teacher features; load it with the features (and encoder) it "
+                    "was trained with"
+                )
+        # The checkpoint knows what the field was trained with; it wins over the current datamanager's guess.
+        self.clip_encoder_spec = data.get("clip_encoder_spec", self.clip_encoder_spec)
+        self.dino_encoder_spec = data.get("dino_encoder_spec", self.dino_encoder_spec)
+        self.feature_scale_range = tuple(data.get("feature_scale_range", self.feature_scale_range))
+        self._prompt = PromptRelevancy(self.clip_encoder_spec)
+
+    def update_to_step(self, step: int) -> None:
+        """Restores the proposal-weight annealing of ``step`` when a checkpoint is loaded (nerfacto sets it only in
+        a training callback), so that a loaded model renders exactly as it did in training."""
+        super().update_to_step(step)
+        self.step = step
+        if self.config.use_proposal_weight_anneal:
+            fraction = float(np.clip(step / self.config.proposal_weights_anneal_max_num_iters, 0.0, 1.0))
+            slope = self.config.proposal_weights_anneal_slope
+            self.proposal_sampler.set_anneal(slope * fraction / ((slope - 1) * fraction + 1))
+
+    # -- training -------------------------------------------------------------------------------------------------
+
+    def get_param_groups(self) -> dict[str, list[Parameter]]:
+        param_groups = super().get_param_groups()
+        param_groups["language"] = list(self.language_field.parameters())
+        return param_groups
+
+    def get_outputs(self, ray_bundle: RayBundle) -> dict[str, Tensor | list]:
+        outputs = super().get_outputs(ray_bundle)
+        if self.training:
+            # nerfacto returns its final samples and weights in training; no second density pass.
+            ray_samples, weights = outputs["ray_samples_list"][-1], outputs["weights_list"][-1]
+        else:
+            ray_samples, weights = self._sample_density(ray_bundle)
+        samples = self._language_samples(ray_samples, weights)
+        features = self.language_field.encode(samples.positions)
+        if self.training:
+            scales = self._training_scales(ray_bundle, samples)
+        else:
+            scales = torch.full_like(samples.distances, self._eval_clip_scale())
+        outputs["clip"] = self._render_clip(features, scales, samples.weights)
+        if self.dino_dim > 0:
+            outputs["dino"] = self._render_mean(self.language_field.dino(features), samples.weights)
+        if not self.training and self._prompt.active:
+            outputs["relevancy_per_scale"] = torch.stack(
+                [
+                    self._prompt(self._render_clip(features, torch.full_like(scales, s), samples.weights))
+                    for s in self.default_feature_scales()
+                ],
+                dim=-1,
+            )
+        return outputs
+
+    def get_metrics_dict(self, outputs, batch) -> dict[str, Tensor]:
+        metrics = super().get_metrics_dict(outputs, batch)
+        if self.training and "clip" in batch:
+            target = batch["clip"].to(outputs["clip"])
+            metrics["clip_cosine"] = F.cosine_similarity(outputs["clip"].detach(), target, dim=-1).mean()
+        return metrics
+
+    def get_loss_dict(self, outputs, batch, metrics_dict=None) -> dict[str, Tensor]:
+        loss_dict = super().get_loss_dict(outputs, batch, metrics_dict)
+        if not self.training:
+            return loss_dict
+        if "clip" not in batch:
+            raise ValueError(
+                "the training batch has no 'clip' targets; train vqff-lerf with VQFFLerfDataManager "
+                "(pipeline.datamanager), which adds them"
+            )
+        clip = F.huber_loss(
+            outputs["clip"], batch["clip"].to(outputs["clip"]), delta=self.config.clip_huber_delta, reduction="none"
+        )
+        loss_dict["clip_loss"] = self.config.clip_loss_weight * clip.sum(dim=-1).nanmean()
+        if self.dino_dim > 0:
+            if "dino" not in batch:
+                raise ValueError(
+                    "the model has a DINO head but the batch has no 'dino' targets; keep "
+                    "--pipeline.datamanager.use-dino True or set --pipeline.model.dino-dim 0"
+                )
+            dino = F.mse_loss(outputs["dino"], batch["dino"].to(outputs["dino"]), reduction="none")
+            loss_dict["dino_loss"] = self.config.dino_loss_weight * dino.sum(dim=-1).nanmean()
+        return loss_dict
+
+    # -- rendering ------------------------------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def get_outputs_for_camera_ray_bundle(self, camera_ray_bundle: RayBundle) -> dict[str, Tensor]:
+        outputs = super().get_outputs_for_camera_ray_bundle(camera_ray_bundle)
+        per_scale = outputs.pop("relevancy_per_scale", None)
+        if per_scale is not None:
+            outputs.update(relevancy_images(per_scale, outputs["rgb"]))
+        return outputs
+
+    @torch.no_grad()
+    def render_feature_scales(
+        self,
+        camera: Cameras,
+        scales: Sequence[float],
+        feature: str = "clip",
+        *,
+        dtype: torch.dtype = torch.float32,
+        output_device: str | torch.device | None = None,
+    ) -> Float[Tensor, "M H W D"]:
+        """Feature maps of one camera at several scales, the export's hot path.
+
+        Per chunk of ``config.eval_num_rays_per_chunk`` rays: proposal sampling, density and the language hash grids
+        run once; only the scale-conditioned CLIP head runs once per scale. Renders in eval mode (restored after).
+
+        Args:
+            camera: one camera (``cameras[i : i + 1]``).
+            scales: M world scales, e.g. :meth:`default_feature_scales`; ignored for "dino".
+            feature: "clip" (unit-norm embeddings, [M, H, W, D]) or "dino" (raw, [1, H, W, Ddino]).
+            dtype: dtype of the result (float16 halves the memory of large exports).
+            output_device: where the result is assembled; None: the model's device.
+        """
+        camera = self._check_camera(camera)
+        scale_list = [float(s) for s in scales] if feature == "clip" else [0.0]
+        if feature == "clip":
+            if not scale_list:
+                raise ValueError("scales is empty; pass at least one scale (e.g. model.default_feature_scales())")
+            dim = self.clip_dim
+        elif feature == "dino":
+            if self.dino_dim == 0:
+                raise ValueError("this model has no DINO head (trained with --pipeline.datamanager.use-dino False)")
+            dim = self.dino_dim
+        else:
+            raise ValueError(f"unknown feature {feature!r}; vqff-lerf renders 'clip' and 'dino'")
+        was_training = self.training
+        self.eval()
+        try:
+            bundle = camera.generate_rays(camera_indices=0, keep_shape=True)
+            height, width = bundle.shape
+            num_rays = height * width
+            out = torch.empty(len(scale_list), num_rays, dim, dtype=dtype, device=output_device or self.device)
+            chunk = self.config.eval_num_rays_per_chunk
+            for start in range(0, num_rays, chunk):
+                rays = bundle.get_row_major_sliced_ray_bundle(start, start + chunk).to(self.device)
+                end = start + len(rays)
+                if self.collider is not None:
+                    rays = self.collider(rays)
+                samples = self._language_samples(*self._sample_density(rays))
+                features = self.language_field.encode(samples.positions)
+                if feature == "dino":
+                    rendered = self._render_mean(self.language_field.dino(features), samples.weights)
+                    out[0, start:end] = rendered.to(out)
+                    continue
+                for m, scale in enumerate(scale_list):
+                    scale_t = torch.full_like(samples.distances, scale)
+                    out[m, start:end] = self._render_clip(features, scale_t, samples.weights).to(out)
+            return out.view(len(scale_list), height, width, dim)
+        finally:
+            self.train(was_training)
+
+    @torch.no_grad()
+    def render_feature_scales_naive(
+        self, camera: Cameras, scales: Sequence[float], **kwargs
+    ) -> Float[Tensor, "M H W D"]:
+        """Reference for :meth:`render_feature_scales` (and its benchmark baseline): one full feature render per
+        scale, each with its own proposal sampling, density and hash-grid pass."""
+        if not len(scales):
+            raise ValueError("scales is empty; pass at least one scale")
+        return torch.cat([self.render_feature_scales(camera, [s], **kwargs) for s in scales])
+
+    # -- helpers --------------------------------------------------------------------------------------------------
+
+    def _check_camera(self, camera: Cameras) -> Cameras:
+        if not isinstance(camera, Cameras):
+            raise ValueError(f"camera must be a nerfstudio Cameras, got {type(camera).__name__}")
+        if camera.shape == ():
+            camera = camera.reshape((1,))
+        if camera.shape != (1,):
+            raise ValueError(f"render one camera at a time (cameras[i : i + 1]), got a batch of shape {camera.shape}")
+        return camera
+
+    def _sample_density(self, ray_bundle: RayBundle) -> tuple[RaySamples, Float[Tensor, "R S 1"]]:
+        """nerfacto's final samples and their weights, without the colour head."""
+        ray_samples, _, _ = self.proposal_sampler(ray_bundle, density_fns=self.density_fns)
+        density, _ = self.field.get_density(ray_samples)
+        return ray_samples, ray_samples.get_weights(density)
+
+    def _language_samples(self, ray_samples: RaySamples, weights: Float[Tensor, "R S 1"]) -> LanguageSamples:
+        """The ``num_language_samples`` heaviest samples of each ray (weights detached: no gradient to geometry)."""
+        weights = weights.detach()
+        frustums = ray_samples.frustums
+        positions = frustums.get_positions().detach()
+        distances = ((frustums.starts + frustums.ends) / 2).detach()
+        k = self.config.num_language_samples
+        if 0 < k < weights.shape[-2]:
+            weights, idx = torch.topk(weights, k, dim=-2, sorted=False)
+            positions = torch.gather(positions, -2, idx.expand(*idx.shape[:-1], 3))
+            distances = torch.gather(distances, -2, idx)
+        return LanguageSamples(positions, distances, weights)
+
+    def _training_scales(self, ray_bundle: RayBundle, samples: LanguageSamples) -> Float[Tensor, "R K 1"]:
+        metadata = ray_bundle.metadata or {}
+        if "clip_scale" not in metadata or "clip_scale_per_distance" not in metadata:
+            raise ValueError(
+                "training rays carry no clip_scale metadata; train vqff-lerf with VQFFLerfDataManager, which adds "
+                "a scale to every ray"
+            )
+        offset = metadata["clip_scale"][:, None, :]
+        per_distance = metadata["clip_scale_per_distance"][:, None, :]
+        return offset + per_distance * samples.distances
+
+    def _eval_clip_scale(self) -> float:
+        if self.config.eval_clip_scale is not None:
+            return float(self.config.eval_clip_scale)
+        return float(sum(self.feature_scale_range) / 2)
+
+    def _render_clip(
+        self, features: Tensor, scales: Float[Tensor, "R K 1"], weights: Float[Tensor, "R K 1"]
+    ) -> Float[Tensor, "R D"]:
+        """LERF's CLIP renderer: weighted sum of unit embeddings, renormalized."""
+        summed = (weights * self.language_field.clip(features, scales)).sum(dim=-2)
+        return summed / summed.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+    @staticmethod
+    def _render_mean(values: Float[Tensor, "R K C"], weights: Float[Tensor, "R K 1"]) -> Float[Tensor, "R C"]:
+        """Weighted mean over the samples of each ray."""
+        return (weights * values).sum(dim=-2) / weights.sum(dim=-2).clamp_min(1e-8)
+
+    def _on_prompt(self, element) -> None:
+        try:
+            self._prompt.set_prompt(element.value, device=self.device)
+        except ValueError as err:
+            CONSOLE.print(f"[bold yellow]Relevancy prompt ignored: {err}")
+
+
+def _resolve_dim(name: str, configured: int | None, teacher: dict | None, required: bool) -> int:
+    """The dimension of a head: the teacher's, checked against the config where both are given."""
+    found = None if teacher is None else int(teacher["dim"])
+    if configured is not None and found is not None and int(configured) != found:
+        raise ValueError(
+            f"--pipeline.model.{name.replace('_', '-')} is {configured} but the teacher features have dimension "
+            f"{found}; fix the setting or use features of dimension {configured}"
+        )
+    if configured is not None:
+        return int(configured)
+    if found is not None:
+        return found
+    if required:
+        raise ValueError(
+            f"VQFFLerfModel needs its teacher features' dimension: train it with VQFFLerfDataManager, which records "
+            f"it in the dataset metadata ('{TEACHER_METADATA_KEY}'), or set --pipeline.model.{name.replace('_', '-')}"
+        )
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# LPIPS without a download at construction
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+class LazyLPIPS:
+    """torchmetrics' LPIPS, built on first use instead of at model construction.
+
+    nerfacto builds LPIPS in ``populate_modules``, which downloads AlexNet weights (fails offline). Here the metric
+    is built when an evaluation first asks for it; if that fails, LPIPS is NaN with one warning and training and
+    the other metrics go on. Not an ``nn.Module``: it adds nothing to checkpoints.
+    """
+
+    def __init__(self, **kwargs) -> None:
+        self._kwargs = kwargs
+        self._metric = None
+        self._error: str | None = None
+
+    def __call__(self, preds: Tensor, target: Tensor) -> Tensor:
+        if self._metric is None and self._error is None:
+            from torchmetrics.image.lpip import LearnedPerceptualImagePatchSimilarity
+
+            try:
+                self._metric = LearnedPerceptualImagePatchSimilarity(**self._kwargs)
+            except Exception as err:  # download failures surface as anything from URLError to RuntimeError
+                self._error = f"{type(err).__name__}: {err}"
+                CONSOLE.print(
+                    f"[bold yellow]LPIPS is unavailable ({self._error}); it is reported as NaN. Put AlexNet's "
+                    "weights (alexnet-owt-7be5be79.pth) under $TORCH_HOME/hub/checkpoints to enable it."
+                )
+        if self._metric is None:
+            return torch.tensor(float("nan"))
+        self._metric = self._metric.to(preds.device)
+        return self._metric(preds, target)
+
+
+@contextlib.contextmanager
+def _lazy_lpips():
+    """Makes nerfacto's ``populate_modules`` build a :class:`LazyLPIPS` instead of torchmetrics' LPIPS."""
+    import torchmetrics.image.lpip as lpip_module
+
+    original = lpip_module.LearnedPerceptualImagePatchSimilarity
+    lpip_module.LearnedPerceptualImagePatchSimilarity = LazyLPIPS
+    try:
+        yield
+    finally:
+        lpip_module.LearnedPerceptualImagePatchSimilarity = original
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Loading a trained run
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def load_trained_model(
+    config_path: str | Path,
+    eval_num_rays_per_chunk: int | None = None,
+    test_mode: Literal["test", "val", "inference"] = "test",
+) -> VQFFLerfModel:
+    """The model of a finished ``ns-train vqff-lerf`` run (``.../config.yml``), in eval mode; see
+    :func:`load_trained_pipeline` for the arguments and errors."""
+    return load_trained_pipeline(config_path, eval_num_rays_per_chunk, test_mode)[1].model
+
+
+def load_trained_pipeline(
+    config_path: str | Path,
+    eval_num_rays_per_chunk: int | None = None,
+    test_mode: Literal["test", "val", "inference"] = "test",
+):
+    """``(config, pipeline)`` of a finished ``ns-train vqff-lerf`` run, loaded through ``eval_setup``.
+
+    Runs moved together with their folder load too: the checkpoints are looked up next to ``config.yml`` when the
+    recorded output directory does not hold the run.
+
+    Args:
+        config_path: the run's ``config.yml``.
+        eval_num_rays_per_chunk: rays per rendering chunk; None keeps the trained config's.
+        test_mode: as ``eval_setup``; "inference" loads no images (enough for rendering).
+
+    Raises:
+        FileNotFoundError: no config file, or no checkpoint for it.
+        ValueError: the config is not a vqff-lerf run, or its method is not registered with nerfstudio.
+    """
+    import yaml
+    from nerfstudio.engine.trainer import TrainerConfig
+
+    config_path = Path(config_path)
+    if not config_path.is_file():
+        raise FileNotFoundError(
+            f"config file {config_path} not found; pass the config.yml of an ns-train vqff-lerf run "
+            "(outputs/<experiment>/vqff-lerf/<timestamp>/config.yml)"
+        )
+    config = yaml.load(config_path.read_text(), Loader=yaml.Loader)
+    if not isinstance(config, TrainerConfig):
+        raise ValueError(f"{config_path} is not a nerfstudio training config")
+    if not isinstance(config.pipeline.model, VQFFLerfModelConfig):
+        raise ValueError(
+            f"{config_path} trains model {type(config.pipeline.model).__name__} (method {config.method_name!r}), "
+            "not a vqff-lerf model"
+        )
+    output_dir = _output_dir_for(config, config_path)
+    checkpoint_dir = output_dir / config.experiment_name / config.method_name / config.timestamp
+    checkpoint_dir = checkpoint_dir / config.relative_model_dir
+    if not checkpoint_dir.is_dir() or not any(checkpoint_dir.glob("step-*.ckpt")):
+        raise FileNotFoundError(
+            f"no checkpoint file (step-*.ckpt) in {checkpoint_dir}; the run saves one every steps_per_save "
+            "iterations and at its end: let it finish (or pass the config.yml of a run that did)"
+        )
+    from nerfstudio.configs.method_configs import all_methods
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    if config.method_name not in all_methods:
+        raise ValueError(
+            f"method {config.method_name!r} is not registered with nerfstudio; install vqff_ns (pip install -e .) "
+            "so that its entry points are found, or set NERFSTUDIO_METHOD_CONFIGS="
+            f"'{config.method_name}=vqff_ns.configs.methods:vqff_lerf'"
+        )
+
+    def update(cfg: TrainerConfig) -> TrainerConfig:
+        cfg.output_dir = output_dir
+        return cfg
+
+    with torch.serialization.safe_globals(_checkpoint_safe_globals()):
+        config, pipeline, _, _ = eval_setup(
+            config_path, eval_num_rays_per_chunk, test_mode, update_config_callback=update
+        )
+    return config, pipeline
+
+
+def _checkpoint_safe_globals() -> list:
+    """numpy scalar types in nerfstudio checkpoints (scheduler state). torch >= 2.6 unpickles with weights_only=True,
+    which nerfstudio 1.1.5 does not override; allowlisting them keeps the safe unpickler on."""
+    import importlib
+
+    try:
+        multiarray = importlib.import_module("numpy._core.multiarray")  # numpy >= 2
+    except ImportError:
+        multiarray = importlib.import_module("numpy.core.multiarray")
+    kinds = (np.float64, np.float32, np.int64, np.int32, np.bool_)
+    return [multiarray.scalar, np.dtype, *(type(np.dtype(kind)) for kind in kinds)]
+
+
+def _output_dir_for(config, config_path: Path) -> Path:
+    """The run's output directory: as recorded if it holds this run, else derived from where config.yml is."""
+    recorded = Path(config.output_dir)
+    if (recorded / config.experiment_name / config.method_name / config.timestamp).is_dir():
+        return recorded
+    run_dir = config_path.resolve().parent
+    if run_dir.name == config.timestamp and run_dir.parent.name == config.method_name:
+        return run_dir.parent.parent.parent
+    return recorded
