@@ -13,7 +13,9 @@ DECLARED = PYPROJECT["project"]["entry-points"].get("nerfstudio.method_configs",
 
 
 def test_installed_entry_points_match_pyproject():
-    installed = {ep.name: ep.value for ep in entry_points(group="nerfstudio.method_configs") if ep.value.startswith("vqff_ns")}
+    installed = {
+        ep.name: ep.value for ep in entry_points(group="nerfstudio.method_configs") if ep.value.startswith("vqff_ns")
+    }
     assert installed == DECLARED, "reinstall the package (pip install -e .) after changing entry points"
     scripts = {ep.name: ep.value for ep in entry_points(group="console_scripts") if ep.value.startswith("vqff_ns")}
     assert scripts == PYPROJECT["project"]["scripts"]
@@ -35,7 +37,11 @@ def test_method_entry_point_loads(name):
 def test_package_import_is_cheap():
     code = (
         "import sys, vqff_ns, vqff_ns.scripts.vqff\n"
-        + "".join(f"import {ep.value.split(':')[0]}\n" for ep in entry_points(group='nerfstudio.method_configs') if ep.value.startswith('vqff_ns'))
+        + "".join(
+            f"import {ep.value.split(':')[0]}\n"
+            for ep in entry_points(group="nerfstudio.method_configs")
+            if ep.value.startswith("vqff_ns")
+        )
         + "heavy = [m for m in ('open_clip', 'timm', 'gsplat.cuda._backend', 'diffusers', 'faiss', 'fast_slic') if m in sys.modules]\n"
         + "print(','.join(heavy))"
     )

@@ -238,7 +238,9 @@ class VQFeatureField:
         if self.labels.ndim != 3:
             raise VQFFFormatError(f"labels must be [N, H, W], got {self.labels.shape}")
         if self.labels.dtype not in (np.uint16, np.int32) or self.superpixel_counts.dtype.kind not in "iu":
-            raise VQFFFormatError(f"labels must be uint16/int32 and counts integers, got {self.labels.dtype}, {self.superpixel_counts.dtype}")
+            raise VQFFFormatError(
+                f"labels must be uint16/int32 and counts integers, got {self.labels.dtype}, {self.superpixel_counts.dtype}"
+            )
         n = self.labels.shape[0]
         if n == 0 or self.labels.shape[1] == 0 or self.labels.shape[2] == 0:
             raise VQFFFormatError(f"a VQ-FF needs at least one frame of non-empty maps, got labels {self.labels.shape}")
@@ -252,7 +254,9 @@ class VQFeatureField:
         if self.camera_to_worlds is not None and self.camera_to_worlds.shape != (n, 4, 4):
             raise VQFFFormatError(f"camera_to_worlds must be [N={n}, 4, 4], got {self.camera_to_worlds.shape}")
         if int(self.labels.max()) >= s or int(self.labels.min()) < 0:
-            raise VQFFFormatError(f"labels span [{int(self.labels.min())}, {int(self.labels.max())}] but there are {s} superpixel slots")
+            raise VQFFFormatError(
+                f"labels span [{int(self.labels.min())}, {int(self.labels.max())}] but there are {s} superpixel slots"
+            )
         h, w = self.labels.shape[1:]
         if (self.superpixel_counts.sum(axis=1) != h * w).any():
             raise VQFFFormatError("superpixel_counts do not add up to the pixels of each frame")
@@ -260,7 +264,9 @@ class VQFeatureField:
             raise VQFFFormatError("a VQ-FF needs at least one feature set")
         for name, fs in self.feature_sets.items():
             if fs.codebook.ndim != 2 or fs.codebook.dtype.kind != "f":
-                raise VQFFFormatError(f"set {name!r}: codebook must be a float [K, D], got {fs.codebook.dtype} {fs.codebook.shape}")
+                raise VQFFFormatError(
+                    f"set {name!r}: codebook must be a float [K, D], got {fs.codebook.dtype} {fs.codebook.shape}"
+                )
             if fs.tables.dtype.kind not in "iu":
                 raise VQFFFormatError(f"set {name!r}: tables must be integers, got {fs.tables.dtype}")
             if fs.tables.ndim != 3 or fs.tables.shape[0] != n or fs.tables.shape[2] != s:

@@ -150,7 +150,9 @@ def _check_frame(frame: FrameInput, expected_sets: Sequence[str] | None) -> tupl
     size = None
     for name, feat in frame.features.items():
         if feat.ndim != 4:
-            raise ValueError(f"frame {frame.name!r}, set {name!r}: features must be [M, H, W, D], got {tuple(feat.shape)}")
+            raise ValueError(
+                f"frame {frame.name!r}, set {name!r}: features must be [M, H, W, D], got {tuple(feat.shape)}"
+            )
         if size is None:
             size = tuple(feat.shape[1:3])
         elif tuple(feat.shape[1:3]) != size:
@@ -173,7 +175,12 @@ def local_stage(frame: FrameInput, config: QuantizerConfig, expected_sets: Seque
     codebooks = {name: local_quantize(feat.to(device), labels_t, segments) for name, feat in frame.features.items()}
     _sync(device)
     return LocalFrame(
-        frame.name, labels, segments, codebooks, frame.camera_to_world, {"superpixels": t_sp, "local": time.perf_counter() - t}
+        frame.name,
+        labels,
+        segments,
+        codebooks,
+        frame.camera_to_world,
+        {"superpixels": t_sp, "local": time.perf_counter() - t},
     )
 
 

@@ -28,7 +28,9 @@ def load_embedding_file(path: Path, dim: int, what: str) -> Float[ndarray, ...]:
     except ValueError as e:
         raise ValueError(f"{path}: not a plain .npy array ({e})") from None
     if not isinstance(arr, np.ndarray) or arr.ndim not in (1, 2) or arr.size == 0:
-        raise ValueError(f"{path}: {what} must be a .npy array of shape [D] or [Q, D], got {getattr(arr, 'shape', type(arr))}")
+        raise ValueError(
+            f"{path}: {what} must be a .npy array of shape [D] or [Q, D], got {getattr(arr, 'shape', type(arr))}"
+        )
     arr = np.asarray(arr, dtype=np.float32)
     if arr.shape[-1] != dim:
         raise ValueError(f"{path}: {what} has dim {arr.shape[-1]} but the feature set is {dim}-d")

@@ -711,7 +711,9 @@ class SyntheticScene:
         key = str(device)
         if key not in self._device_banks:  # one copy per device, not a 134 MB transfer per frame
             bank = self._noise_bank
-            self._device_banks[key] = _NoiseBank(bank.vectors.to(device), bank.sq_norms.to(device), bank.dot_embeddings.to(device))
+            self._device_banks[key] = _NoiseBank(
+                bank.vectors.to(device), bank.sq_norms.to(device), bank.dot_embeddings.to(device)
+            )
         return self._device_banks[key]
 
     # -- writing --------------------------------------------------------------------------------------------------
