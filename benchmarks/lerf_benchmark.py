@@ -228,6 +228,7 @@ def main() -> None:
     trainer = Trainer(config)
     trainer.setup()
     setup_s = time.perf_counter() - t
+    config.save_config()  # config.yml next to the checkpoint: the run loads with eval_setup (ns-vqff export)
     timer = IterationTimer(trainer, device)
     if device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
