@@ -11,6 +11,9 @@ Two kinds of model are exported:
   ``export_feature_sets() -> {name: scales or None}``;
 * any other nerfstudio model, by naming the output of ``get_outputs_for_camera`` that holds a feature map
   (``--output-name``), exported as a single-scale feature set.
+
+Under torchrun (``vqff_ns.distributed``) every rank loads the run with ``eval_setup`` on its own device and renders
+only the frames of its batches; rank 0 assembles the file, identical to a single process's.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from jaxtyping import Float, UInt8
 from numpy import ndarray
 from torch import Tensor
 
+from vqff_ns.distributed import DistributedContext, current
 from vqff_ns.quantize.quantizer import FeatureSetInfo, FrameInput, QuantizerConfig, quantize_frames
 from vqff_ns.vqff import VQFeatureField
 
@@ -61,15 +65,31 @@ class ExportConfig:
 
 @dataclass
 class ExportStats:
-    """Seconds per stage, summed over the export."""
+    """Seconds per stage, summed over the export (and over ranks in a distributed one)."""
 
     stages: dict[str, float] = field(default_factory=dict)
     frames: int = 0
     total_s: float = 0.0
+    """Wall-clock seconds of the export (the slowest rank's), model loading excluded."""
     peak_gpu_bytes: int | None = None
+    """Peak GPU memory of one rank (the largest)."""
+    ranks: int = 1
+    """Processes the export ran on."""
 
     def add(self, key: str, seconds: float) -> None:
         self.stages[key] = self.stages.get(key, 0.0) + seconds
+
+    @classmethod
+    def merge(cls, per_rank: list[ExportStats]) -> ExportStats:
+        """One report for a distributed export: stage seconds summed over ranks, wall and memory of the largest."""
+        merged = cls(frames=max(s.frames for s in per_rank), ranks=len(per_rank))
+        for stats in per_rank:
+            for key, seconds in stats.stages.items():
+                merged.add(key, seconds)
+        merged.total_s = max(s.total_s for s in per_rank)
+        peaks = [s.peak_gpu_bytes for s in per_rank if s.peak_gpu_bytes is not None]
+        merged.peak_gpu_bytes = max(peaks) if peaks else None
+        return merged
 
 
 def _sync(device: torch.device) -> None:
@@ -232,8 +252,20 @@ class FieldFrameSource:
         return FrameInput(self.frame_names[i], image, features, camera_to_world=c2w)
 
 
-def export_pipeline(pipeline, config: ExportConfig, progress: bool = True, job: dict[str, Any] | None = None):
-    """Exports a loaded pipeline; returns (VQFeatureField, ExportStats)."""
+def export_pipeline(
+    pipeline,
+    config: ExportConfig,
+    progress: bool = True,
+    job: dict[str, Any] | None = None,
+    distributed: DistributedContext | None = None,
+):
+    """Exports a loaded pipeline; returns (VQFeatureField, ExportStats).
+
+    Distributed (default: the current torchrun job, if any): call it on every rank with the pipeline that rank
+    loaded; each renders its batches' frames. Rank 0 gets the field, the others None; every rank gets the stats of
+    the whole export (:meth:`ExportStats.merge`).
+    """
+    ctx = distributed or current()
     source = FieldFrameSource(pipeline, config)
     device = source.device
     if device.type == "cuda":
@@ -270,12 +302,15 @@ def export_pipeline(pipeline, config: ExportConfig, progress: bool = True, job: 
         resume=config.resume,
         progress=progress,
         on_batch=on_batch,
+        distributed=ctx,
     )
     stats = source.stats
     stats.total_s = time.perf_counter() - t
     stats.frames = source.num_frames
     if device.type == "cuda":
         stats.peak_gpu_bytes = int(torch.cuda.max_memory_allocated(device))
+    if ctx.is_distributed:
+        stats = ExportStats.merge(ctx.all_gather_object(stats))
     return vqff, stats
 
 
@@ -312,7 +347,15 @@ def load_pipeline(load_config: Path, eval_num_rays_per_chunk: int | None = None)
     return pipeline, checkpoint, step
 
 
-def export(config: ExportConfig, progress: bool = True) -> tuple[VQFeatureField, ExportStats]:
-    """Loads the run with ``eval_setup`` and exports it."""
+def export(
+    config: ExportConfig, progress: bool = True, distributed: DistributedContext | None = None
+) -> tuple[VQFeatureField | None, ExportStats]:
+    """Loads the run with ``eval_setup`` and exports it.
+
+    Distributed (default: the current torchrun job, if any): every rank loads the run on its device (the current
+    CUDA device that :func:`vqff_ns.distributed.init_distributed` set, or the CPU) and renders its share; rank 0
+    returns the field, the others None.
+    """
     pipeline, checkpoint, step = load_pipeline(config.load_config, config.eval_num_rays_per_chunk)
-    return export_pipeline(pipeline, config, progress=progress, job={"checkpoint": str(checkpoint), "step": step})
+    job = {"checkpoint": str(checkpoint), "step": step}
+    return export_pipeline(pipeline, config, progress=progress, job=job, distributed=distributed)

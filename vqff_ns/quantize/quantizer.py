@@ -5,6 +5,11 @@ feature sets), local quantization (spherical mean per superpixel and scale), the
 k-means over the batch's pooled local codebooks, per scale, K = ceil(alpha * pooled size)). Each finished batch
 is written as a shard, so only one batch of feature maps is ever in memory and an interrupted run resumes from
 the last finished batch; the final file is assembled from the shards and appears atomically.
+
+Batches are independent, so a torchrun job splits them across ranks (``vqff_ns.distributed``): each rank quantizes
+every world_size-th unfinished batch into the shared work dir, and rank 0 assembles the same file a single process
+writes (same bytes: every batch is computed by the same code from the same inputs, and nothing about ranks is
+recorded).
 """
 
 from __future__ import annotations
@@ -13,8 +18,8 @@ import hashlib
 import json
 import shutil
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -24,6 +29,7 @@ from jaxtyping import Float, Int, UInt8
 from numpy import ndarray
 from torch import Tensor
 
+from vqff_ns.distributed import DistributedContext, DistributedError, current
 from vqff_ns.quantize.kmeans import KMeansConfig, num_clusters, spherical_kmeans
 from vqff_ns.quantize.local import local_quantize
 from vqff_ns.quantize.superpixels import SuperpixelConfig, compute_superpixels, patch_labels, patch_size_for_segments
@@ -334,22 +340,67 @@ def assemble(
     )
 
 
+SHARED_DIR_TIMEOUT_S = 30.0
+"""How long a rank waits for files another rank wrote to show up in the work dir (network filesystems cache
+directory listings) before it reports the folder as not shared."""
+
+_SESSION_FILE = "session"
+
+
+def parts_dir(output: Path) -> Path:
+    """The work dir of an output: ``<output>.parts/`` next to it (shards, manifest; shared by every rank)."""
+    output = Path(output)
+    return output.with_name(output.name + ".parts")
+
+
+def _wait_until(ready: Callable[[], bool], timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while not ready():
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.2)
+    return True
+
+
 class VQFFWriter:
     """Streams batches to shard files next to the output and assembles the final file atomically.
 
     Shards live in ``<output>.parts/``. A manifest pins the job (frame names, batch size, quantization config); a
     resumed run with a different job is refused rather than mixing results.
 
+    In a distributed run every rank makes a writer (a collective): rank 0 prepares the folder and writes a fresh
+    session token; every other rank must read that token and the same job hash back from the folder, which fails
+    clearly when the folder is not shared or the ranks were given different inputs.
+
     Args:
         output: final .vqff path.
-        job: JSON-able description of the job; must be identical when resuming.
+        job: JSON-able description of the job; must be identical when resuming (and on every rank).
         resume: keep and reuse finished shards of an interrupted run (otherwise they are discarded).
+        distributed: the torchrun job this writer is part of (default: the current one, a single process outside).
     """
 
-    def __init__(self, output: Path, job: dict[str, Any], resume: bool = False) -> None:
+    def __init__(
+        self,
+        output: Path,
+        job: dict[str, Any],
+        resume: bool = False,
+        distributed: DistributedContext | None = None,
+    ) -> None:
         self.output = Path(output)
-        self.parts = self.output.with_name(self.output.name + ".parts")
+        self.parts = parts_dir(self.output)
         self.job_hash = hashlib.sha256(json.dumps(job, sort_keys=True, default=str).encode()).hexdigest()
+        self.distributed = distributed or current()
+        ctx = self.distributed
+        token = None
+        with ctx.collective_errors():
+            if ctx.is_main:
+                token = self._prepare(job, resume)
+        token = ctx.broadcast_object(token)
+        with ctx.collective_errors():
+            if not ctx.is_main:
+                self._attach(token)
+
+    def _prepare(self, job: dict[str, Any], resume: bool) -> str | None:
         manifest = self.parts / "manifest.json"
         if self.parts.exists() and resume:
             if not manifest.is_file():
@@ -365,6 +416,37 @@ class VQFFWriter:
                 shutil.rmtree(self.parts)
             self.parts.mkdir(parents=True)
             write_atomic(manifest, json.dumps({"job_hash": self.job_hash, "job": job}, default=str).encode())
+        if not self.distributed.is_distributed:
+            return None
+        import uuid
+
+        token = uuid.uuid4().hex
+        write_atomic(self.parts / _SESSION_FILE, token.encode())
+        return token
+
+    def _attach(self, token: str) -> None:
+        """A non-zero rank checks that it sees the folder rank 0 just prepared, for the same job."""
+        rank = self.distributed.rank
+        session = self.parts / _SESSION_FILE
+
+        def sees_token() -> bool:
+            try:
+                return session.read_text() == token
+            except OSError:
+                return False
+
+        if not _wait_until(sees_token, SHARED_DIR_TIMEOUT_S):
+            raise DistributedError(
+                f"rank {rank} does not see the work dir {self.parts} that rank 0 prepared: the output's folder must be "
+                "on a filesystem shared by every rank (several hosts: NFS, Lustre, ...), and only one run may write "
+                "an output at a time"
+            )
+        previous = json.loads((self.parts / "manifest.json").read_text())
+        if previous.get("job_hash") != self.job_hash:
+            raise DistributedError(
+                f"rank {rank} describes a different job than rank 0 (frames, features or settings differ between "
+                "ranks): every rank must see the same inputs and get the same arguments"
+            )
 
     def shard_path(self, index: int) -> Path:
         return self.parts / f"batch_{index:05d}.safetensors"
@@ -387,10 +469,23 @@ class VQFFWriter:
         meta = json.loads(json.loads(raw[8 : 8 + header_len])["__metadata__"]["meta"])
         return QuantizedBatch.from_tensors(load(raw), meta)
 
+    def _missing(self, batches: Iterable[int]) -> list[int]:
+        wanted = set(batches)
+        if self.distributed.is_distributed:
+            # Shards of other ranks: stat each (a fresh lookup), allowing for a network filesystem's caches.
+            _wait_until(lambda: all(self.shard_path(i).is_file() for i in wanted), SHARED_DIR_TIMEOUT_S)
+            return sorted(i for i in wanted if not self.shard_path(i).is_file())
+        return sorted(wanted - self.completed())
+
     def finalize(
         self, num_batches: int, sets: dict[str, FeatureSetInfo], metadata: dict[str, Any] | None = None
     ) -> VQFeatureField:
-        missing = sorted(set(range(num_batches)) - self.completed())
+        missing = self._missing(range(num_batches))
+        if missing and self.distributed.is_distributed:
+            raise DistributedError(
+                f"cannot finalize: the shards of batches {missing} are not in {self.parts} as seen from rank 0, though "
+                "every rank reported its batches done; the output's folder must be on a filesystem shared by every rank"
+            )
         if missing:
             raise RuntimeError(f"cannot finalize: batches {missing} are not finished")
         vqff = assemble([self.read_batch(i) for i in range(num_batches)], sets, metadata)
@@ -414,17 +509,29 @@ def quantize_frames(
     resume: bool = False,
     progress: bool = True,
     on_batch: Callable[[int, QuantizedBatch], None] | None = None,
-) -> VQFeatureField:
+    distributed: DistributedContext | None = None,
+) -> VQFeatureField | None:
     """Quantizes ``num_frames`` frames from ``source`` batch by batch into ``output`` (resumable).
 
     Peak memory holds one batch of feature maps. ``job`` identifies the run for resuming (defaults to the config,
     frame count and feature sets). ``on_batch`` is called after each batch is written (e.g. for timing reports).
+
+    Distributed (``distributed``, default: the job :func:`vqff_ns.distributed.init_distributed` joined): a collective
+    call on every rank. The unfinished batches are dealt round robin (rank r takes the r-th, (r + W)-th, ...), so
+    ranks get equal shares on a fresh run and on a resume with any number of ranks; ``source`` is called only for
+    this rank's frames and computes on ``cuda:LOCAL_RANK`` when ``config.device`` is CUDA. Rank 0 assembles the
+    file once every rank is done and returns it; the other ranks return None. The file equals a single process's
+    byte for byte: each batch's result depends only on its frames and the config (k-means seeds its own generator
+    from ``config.kmeans.seed`` per batch), and the recorded config is the one given, not the per-rank device. (Same
+    kind of device, and on CPU the same torch thread count: CPU reductions round by thread count.)
     """
     if num_frames < 1:
         raise ValueError("no frames to quantize")
     for name in sets:
         if not name or "/" in name:
             raise ValueError(f"feature-set name {name!r} must be non-empty and contain no '/'")
+    ctx = distributed or current()
+    run_config = replace(config, device=str(ctx.device(config.device))) if ctx.is_distributed else config
     job = job or {}
     job = {
         **job,
@@ -432,10 +539,17 @@ def quantize_frames(
         "quantizer": config.to_dict(),
         "sets": {k: asdict(v) for k, v in sets.items()},
     }
-    writer = VQFFWriter(output, job, resume=resume)
+    writer = VQFFWriter(output, job, resume=resume, distributed=ctx)
     b = config.batch_size
     num_batches = -(-num_frames // b)
-    done = writer.completed() if resume else set()
+    done = writer.completed() if resume and ctx.is_main else set()
+    done = ctx.broadcast_object(done)  # rank 0's view of the shared folder decides
+    pending = [i for i in range(num_batches) if i not in done]
+    mine = ctx.shard(pending)
+
+    def frames_in(index: int) -> int:
+        return min(b, num_frames - index * b)
+
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -445,27 +559,31 @@ def quantize_frames(
         TimeRemainingColumn,
     )
 
+    label = "quantize" if not ctx.is_distributed else f"quantize (rank 0 of {ctx.world_size})"
     columns = (
-        TextColumn("[bold]quantize"),
+        TextColumn(f"[bold]{label}"),
         BarColumn(),
         MofNCompleteColumn(),
         TimeElapsedColumn(),
         TimeRemainingColumn(),
     )
-    with Progress(*columns, disable=not progress, transient=False) as bar:
-        task = bar.add_task("frames", total=num_frames, completed=sum(min(b, num_frames - i * b) for i in done))
-        for index in range(num_batches):
-            if index in done:
-                continue
+    # The bar shows this rank's frames (rank 0's only in a distributed run), counting finished batches as done.
+    total = sum(frames_in(i) for i in mine) + (0 if ctx.is_distributed else sum(frames_in(i) for i in done))
+    with (
+        ctx.collective_errors(),
+        Progress(*columns, disable=not progress or not ctx.is_main, transient=False) as bar,
+    ):
+        task = bar.add_task("frames", total=total, completed=total - sum(frames_in(i) for i in mine))
+        for index in mine:
             local_frames, source_time = [], 0.0
             for i in range(index * b, min(num_frames, (index + 1) * b)):
                 t = time.perf_counter()
                 frame = source(i)
                 source_time += time.perf_counter() - t
                 # Local quantization right away: only one frame's maps exist at a time (memory O(M H W D)).
-                local_frames.append(local_stage(frame, config, expected_sets=list(sets)))
+                local_frames.append(local_stage(frame, run_config, expected_sets=list(sets)))
                 del frame
-            batch = global_stage(local_frames, config)
+            batch = global_stage(local_frames, run_config)
             batch.timings = {"source": source_time, **batch.timings}
             t = time.perf_counter()
             writer.write_batch(index, batch)
@@ -475,4 +593,8 @@ def quantize_frames(
                 on_batch(index, batch)
             bar.advance(task, len(batch.frame_names))
     meta = {**(metadata or {}), "quantization": config.to_dict()}
-    return writer.finalize(num_batches, sets, meta)
+    vqff = None
+    with ctx.collective_errors():
+        if ctx.is_main:
+            vqff = writer.finalize(num_batches, sets, meta)
+    return vqff

@@ -4,6 +4,9 @@ The codebook is scored once (``relevancy`` on K rows); the scores are gathered t
 tables, so every frame's maximum relevancy, its chosen scale (LERF: the scale with the highest maximum) and its
 mask area (pixel counts of superpixels above the threshold) come without touching a pixel. Pixels are touched only
 by :meth:`QueryResult.mask` and :meth:`QueryResult.relevancy_map`.
+
+Under torchrun (``vqff_ns.distributed``) each rank holds and scores a contiguous block of the codebook's rows and the
+scores are all-gathered, so every rank ends with the same result (rank 0 writes the outputs).
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from torch import Tensor
 from vqff_ns.query.relevancy import CANONICAL_NEGATIVES, relevancy
 
 if TYPE_CHECKING:
+    from vqff_ns.distributed import DistributedContext
     from vqff_ns.vqff import FeatureSet, VQFeatureField
 
 
@@ -146,8 +150,9 @@ class QueryEngine:
     Args:
         vqff: the field.
         feature_set: name of the set to query (default set for None).
-        device: where scoring and gathers run ('cpu' or 'cuda').
+        device: where scoring and gathers run ('cpu' or 'cuda'; 'cuda' is ``cuda:LOCAL_RANK`` under torchrun).
         scales: optional subset of scale indices to search over (default: all).
+        distributed: the torchrun job whose ranks share the scoring (default: the current one, if any).
     """
 
     def __init__(
@@ -156,22 +161,26 @@ class QueryEngine:
         feature_set: str | None = None,
         device: str | torch.device = "cpu",
         scales: Sequence[int] | None = None,
+        distributed: DistributedContext | None = None,
     ) -> None:
+        from vqff_ns.distributed import current
+        from vqff_ns.quantize.quantizer import check_device
         from vqff_ns.vqff import as_tensor
 
         self.vqff = vqff
         self.feature_set = vqff.feature_set(feature_set)
-        self.device = torch.device(device)
+        self.distributed = distributed or current()
+        self.device = self.distributed.device(check_device(device))
         m = self.feature_set.num_scales
         if scales is not None and any(not -m <= int(s) < m for s in scales):
             raise ValueError(f"scale indices {list(scales)} out of range for {m} scales")
         self.scale_ids = list(range(m)) if scales is None else [int(s) % m for s in scales]
         if not self.scale_ids:
             raise ValueError("scales must name at least one scale")
-        from vqff_ns.quantize.quantizer import check_device
-
-        check_device(device)
-        self.codebook = as_tensor(self.feature_set.codebook, self.device, torch.float32)
+        # Rows [lo, hi) of the codebook this rank holds and scores: all of them in a single process.
+        self.code_rows = self.distributed.row_range(self.feature_set.codebook_size)
+        lo, hi = self.code_rows
+        self.codebook = as_tensor(self.feature_set.codebook[lo:hi], self.device, torch.float32)
         codes = self.feature_set.global_codes()[:, self.scale_ids]
         self.codes = as_tensor(codes, self.device)  # [N, M', S] rows of the codebook
         self.counts = as_tensor(vqff.superpixel_counts, self.device, torch.long)  # [N, S]
@@ -192,8 +201,11 @@ class QueryEngine:
         if negatives is None:
             negatives = canonical_negative_embeddings(self.feature_set, device=str(self.device))
         positive, negatives = _as_tensor(positive), _as_tensor(negatives)
+        if self.distributed.is_distributed:  # one query for all ranks, whatever each embedded
+            positive, negatives = self.distributed.broadcast_object((positive.cpu(), negatives.cpu()))
         t1 = time.perf_counter()
         codebook_scores = relevancy(self.codebook, positive.to(self.device), negatives.to(self.device))
+        codebook_scores = self.distributed.all_gather_rows(codebook_scores)  # [K]: every rank's block, in order
         sync()
         t2 = time.perf_counter()
         scores = codebook_scores[self.codes]  # [N, M', S]

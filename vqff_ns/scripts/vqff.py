@@ -112,9 +112,18 @@ class Quantize:
     quantization: Annotated[QuantizeArgs, tyro.conf.OmitArgPrefixes] = field(default_factory=QuantizeArgs)
     encoder: Annotated[EncoderArgs, tyro.conf.OmitArgPrefixes] = field(default_factory=EncoderArgs)
     resume: bool = False
-    """Continue an interrupted run from its last finished batch."""
+    """Continue an interrupted run from its last finished batch (with any number of torchrun ranks)."""
+    backend: Literal["nccl", "gloo"] | None = None
+    """torch.distributed backend under torchrun (default: nccl on CUDA, gloo on CPU); unused in one process."""
 
     def main(self) -> None:
+        from vqff_ns.distributed import distributed_session
+
+        config = self.quantization.config()
+        with distributed_session(config.device, self.backend) as ctx:
+            self._run(config, ctx)
+
+    def _run(self, config, ctx) -> None:
         from vqff_ns.data.precomputed import PrecomputedFeatures, load_image
         from vqff_ns.quantize.quantizer import FeatureSetInfo, quantize_frames
 
@@ -132,7 +141,7 @@ class Quantize:
             source.frame,
             len(source),
             {self.set_name: FeatureSetInfo(scales=scales, encoder=spec)},
-            self.quantization.config(),
+            config,
             self.output,
             metadata={
                 "images_dir": str(Path(self.images_dir).resolve()),
@@ -142,8 +151,14 @@ class Quantize:
             # Names, sizes and mtimes of the feature files: resuming over regenerated features is refused.
             job={"features": source.fingerprint(), "features_dir": str(Path(self.features_dir).resolve())},
             resume=self.resume,
+            distributed=ctx,
         )
-        CONSOLE.print(f"[green]wrote[/green] {self.output} ({vqff.num_frames} frames, {time.perf_counter() - t:.1f} s)")
+        if not ctx.is_main:
+            return
+        ranks = f", {ctx.world_size} ranks" if ctx.is_distributed else ""
+        CONSOLE.print(
+            f"[green]wrote[/green] {self.output} ({vqff.num_frames} frames, {time.perf_counter() - t:.1f} s{ranks})"
+        )
         print_info(vqff, self.output)
 
 
@@ -170,9 +185,18 @@ class Query:
     images_dir: Path | None = None
     """RGB frames for overlays (default: the folder recorded in the file, if any)."""
     device: str = "cpu"
-    """Device for scoring."""
+    """Device for scoring ('cuda' is cuda:LOCAL_RANK under torchrun)."""
+    backend: Literal["nccl", "gloo"] | None = None
+    """torch.distributed backend under torchrun, where ranks share the codebook scoring (default: nccl on CUDA,
+    gloo on CPU); unused in one process."""
 
     def main(self) -> None:
+        from vqff_ns.distributed import distributed_session
+
+        with distributed_session(self.device, self.backend) as ctx:
+            self._run(ctx)
+
+    def _run(self, ctx) -> None:
         from vqff_ns.query.io import load_query_embeddings, write_query_outputs
         from vqff_ns.query.masks import QueryEngine
         from vqff_ns.vqff import VQFeatureField
@@ -180,11 +204,13 @@ class Query:
         t0 = time.perf_counter()
         vqff = VQFeatureField.load(self.vqff)
         t1 = time.perf_counter()
-        engine = QueryEngine(vqff, feature_set=self.feature_set, device=self.device)
+        engine = QueryEngine(vqff, feature_set=self.feature_set, device=self.device, distributed=ctx)
         positive, negatives = load_query_embeddings(engine, self.prompt, self.embedding, self.negatives)
         t2 = time.perf_counter()
         result = engine.query(positive, negatives, threshold=self.threshold)
         result.timings = {"load_file": t1 - t0, "embed_text": t2 - t1, **result.timings}
+        if not ctx.is_main:  # every rank has the result; one writes it
+            return
         write_query_outputs(result, vqff, self.output_dir, overlays=self.overlays, images_dir=self.images_dir)
         n_hit = int((result.mask_area > 0).sum())
         CONSOLE.print(
@@ -216,9 +242,20 @@ class Export:
     """Superpixels on the 'rendered' RGB or the 'dataset' image."""
     quantization: Annotated[QuantizeArgs, tyro.conf.OmitArgPrefixes] = field(default_factory=QuantizeArgs)
     resume: bool = False
-    """Continue an interrupted export from its last finished batch."""
+    """Continue an interrupted export from its last finished batch (with any number of torchrun ranks)."""
+    backend: Literal["nccl", "gloo"] | None = None
+    """torch.distributed backend under torchrun (default: nccl on CUDA, gloo on CPU); unused in one process."""
 
     def main(self) -> None:
+        import torch
+
+        from vqff_ns.distributed import distributed_session
+
+        # eval_setup renders on CUDA whenever it exists: one GPU per rank then.
+        with distributed_session("cuda" if torch.cuda.is_available() else "cpu", self.backend) as ctx:
+            self._run(ctx)
+
+    def _run(self, ctx) -> None:
         from vqff_ns.export.exporter import ExportConfig, export
 
         if self.split not in ("train", "eval", "all"):
@@ -237,9 +274,13 @@ class Export:
             quantizer=self.quantization.config(),
             resume=self.resume,
         )
-        vqff, stats = export(config)
+        vqff, stats = export(config, progress=ctx.is_main, distributed=ctx)
+        if not ctx.is_main:
+            return
+        ranks = f" on {stats.ranks} ranks (stage seconds summed over ranks)" if stats.ranks > 1 else ""
         table = Table(
             title=f"export: {stats.frames} frames in {stats.total_s:.1f} s ({stats.total_s / stats.frames:.3f} s/frame)"
+            + ranks
         )
         table.add_column("stage")
         table.add_column("s total")
