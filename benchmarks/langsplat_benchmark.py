@@ -252,6 +252,7 @@ def train_run(scene_dir: Path, workdir: Path, preset: dict, latent_dim: int, dev
             scheduler.max_steps = iterations
     torch.manual_seed(0)
     config.set_timestamp()
+    config.save_config()  # config.yml next to the checkpoint: the run loads with eval_setup (ns-vqff export)
     trainer = config.setup(local_rank=0, world_size=1)
     trainer.setup()
     if device.startswith("cuda"):

@@ -223,6 +223,7 @@ def main() -> None:
 
     scene_dir = write_scene(args.scene_dir / args.preset, preset["scene"])
     config = trainer_config(args, preset, scene_dir, args.work_dir / args.preset)
+    config.set_timestamp()
     torch.manual_seed(0)
     t = time.perf_counter()
     trainer = Trainer(config)

@@ -1,0 +1,193 @@
+"""`ns-vqff export` benchmark: seconds per frame by stage and peak GPU memory, plus query vs render speed.
+
+For each trained run (``--load-config``, one or more: a vqff-lerf and a vqff-langsplat run), in one process:
+
+  * export: the run is loaded with ``eval_setup`` and exported with the ``ns-vqff export`` code path (every
+    feature set the model offers: vqff-lerf 30 CLIP scales + DINO, vqff-langsplat 3 levels); seconds per frame
+    for each stage (render per feature set, render RGB, superpixels, local, global, write) and peak GPU memory;
+  * query: one prompt over all frames with the exported VQ-FF (``QueryEngine``: codebook scoring + table gathers,
+    and again with every frame's mask materialized) vs the same relevancy obtained by rendering every frame's
+    feature maps from the field at every scale and scoring each pixel (what LERF's viewer does per view); their
+    ratio, and how often both choose the same best scale.
+
+The prompt is the scene's first object embedding (``embeddings.npy`` of the synthetic scene when the run's data has
+it, else a random unit vector); the negatives are the scene's other embeddings or random unit vectors.
+
+    python benchmarks/export_benchmark.py --load-config outputs/.../config.yml [more configs] --output out.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def prompt_vectors(data_dir: Path, dim: int) -> tuple[np.ndarray, np.ndarray, str]:
+    """(positive [D], negatives [4, D], where they came from)."""
+    path = Path(data_dir) / "embeddings.npy"
+    if path.is_file():
+        emb = np.load(path).astype(np.float32)
+        if emb.shape[1] == dim and emb.shape[0] >= 5:
+            return emb[1], emb[[0, 2, 3, 4]], f"{path} rows 1 vs 0,2,3,4"
+    rng = np.random.default_rng(0)
+    vectors = rng.standard_normal((5, dim)).astype(np.float32)
+    vectors /= np.linalg.norm(vectors, axis=1, keepdims=True)
+    return vectors[0], vectors[1:], "random unit vectors"
+
+
+@torch.no_grad()
+def render_relevancy(source, feature_set: str, positive: torch.Tensor, negatives: torch.Tensor, frames=None):
+    """Relevancy by rendering every frame (or ``frames`` of them) at every scale; returns (seconds, best scale)."""
+    from vqff_ns.query.relevancy import relevancy
+
+    info = source.sets[feature_set]
+    model, device = source.model, source.device
+    best = []
+    sync(device)
+    t = time.perf_counter()
+    for i in range(source.num_frames if frames is None else frames):
+        camera = source.cameras[i : i + 1].to(device)
+        maps = model.render_feature_scales(camera, info.scales, feature=feature_set)  # [M, H, W, D]
+        m = maps.shape[0]
+        rel = relevancy(maps.reshape(-1, maps.shape[-1]), positive, negatives).reshape(m, -1)
+        best.append(rel.amax(dim=1).argmax())
+    best = torch.stack(best).cpu().numpy()
+    sync(device)
+    return time.perf_counter() - t, best
+
+
+def bench_run(load_config: Path, args) -> dict:
+    from vqff_ns.export.exporter import ExportConfig, FieldFrameSource, export_pipeline, load_pipeline
+    from vqff_ns.quantize.quantizer import QuantizerConfig
+    from vqff_ns.query.masks import QueryEngine, masks_for_frames
+
+    t = time.perf_counter()
+    pipeline, checkpoint, step = load_pipeline(load_config)
+    load_s = time.perf_counter() - t
+    output = Path(args.work_dir) / f"{load_config.parent.parent.name}_{load_config.parent.name}.vqff"
+    output.parent.mkdir(parents=True, exist_ok=True)
+    output.unlink(missing_ok=True)
+    quantizer = QuantizerConfig(batch_size=args.batch_size, device=str(pipeline.model.device))
+    if args.codebook_size is not None:
+        quantizer.codebook_size = args.codebook_size
+    config = ExportConfig(load_config=load_config, output=output, downscale=args.downscale, quantizer=quantizer)
+    vqff, stats = export_pipeline(pipeline, config, progress=not args.quiet)
+    frames = stats.frames
+    report: dict = {
+        "load_config": str(load_config),
+        "method": type(pipeline.model).__name__,
+        "step": step,
+        "load_s": load_s,
+        "frames": frames,
+        "resolution": list(vqff.labels.shape[1:]),
+        "feature_sets": {
+            name: {"scales": len(info.scales), "dim": int(vqff.feature_set(name).codebook.shape[-1])}
+            for name, info in FieldFrameSource(pipeline, config).sets.items()
+        },
+        "batch_size": quantizer.batch_size,
+        "export_s_per_frame": stats.total_s / frames,
+        "stage_s_per_frame": {k: v / frames for k, v in stats.stages.items()},
+        "peak_gpu_mb": None if stats.peak_gpu_bytes is None else stats.peak_gpu_bytes / 2**20,
+        "file_mb": output.stat().st_size / 2**20,
+    }
+
+    # Query: the VQ-FF vs rendering the field, same prompt, same scales, all frames.
+    device = torch.device(pipeline.model.device)
+    source = FieldFrameSource(pipeline, config)
+    name = next(iter(source.sets))
+    dim = int(vqff.feature_set(name).codebook.shape[-1])
+    positive, negatives, origin = prompt_vectors(pipeline.datamanager.config.data, dim)
+    engine = QueryEngine(vqff, feature_set=name, device=device)
+    engine.query(positive, negatives)  # warm up
+    times, with_masks = [], []
+    for _ in range(args.repeats):
+        sync(device)
+        t = time.perf_counter()
+        result = engine.query(positive, negatives)
+        sync(device)
+        times.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        masks_for_frames(result)
+        with_masks.append(times[-1] + time.perf_counter() - t)
+    pos_t = torch.as_tensor(positive, device=device)
+    neg_t = torch.as_tensor(negatives, device=device)
+    render_relevancy(source, name, pos_t, neg_t, frames=1)  # warm up (kernels, allocator)
+    render_s, render_best = render_relevancy(source, name, pos_t, neg_t)
+    report["query"] = {
+        "feature_set": name,
+        "prompt": origin,
+        "frames": frames,
+        "scales": len(source.sets[name].scales),
+        "vqff_ms_all_frames": 1e3 * min(times),
+        "vqff_with_masks_ms_all_frames": 1e3 * min(with_masks),
+        "render_ms_all_frames": 1e3 * render_s,
+        "render_ms_per_frame": 1e3 * render_s / frames,
+        "speedup": render_s / min(times),
+        "speedup_with_masks": render_s / min(with_masks),
+        "same_best_scale_fraction": float(np.mean(render_best == result.best_scale)),
+    }
+    del pipeline, source, engine
+    if device.type == "cuda":
+        torch.cuda.empty_cache()
+    return report
+
+
+def markdown(reports: list[dict], device: str) -> str:
+    lines = [f"## ns-vqff export ({device})\n"]
+    stages = sorted({k for r in reports for k in r["stage_s_per_frame"]})
+    lines.append("| run | frames | size | sets | total s/frame | " + " | ".join(stages) + " | peak GPU MB |")
+    lines.append("|---" * (6 + len(stages)) + "|")
+    for r in reports:
+        sets = ", ".join(f"{k} {v['scales']}x{v['dim']}" for k, v in r["feature_sets"].items())
+        size = "x".join(map(str, r["resolution"]))
+        per = " | ".join(f"{r['stage_s_per_frame'].get(k, 0.0):.4f}" for k in stages)
+        peak = "n/a" if r["peak_gpu_mb"] is None else f"{r['peak_gpu_mb']:.0f}"
+        lines.append(
+            f"| {r['method']} | {r['frames']} | {size} | {sets} | {r['export_s_per_frame']:.4f} | {per} | {peak} |"
+        )
+    lines.append("\n| run | query (VQ-FF) ms, all frames | + masks ms | render + relevancy ms | ratio | same scale |")
+    lines.append("|---|---|---|---|---|---|")
+    for r in reports:
+        q = r["query"]
+        lines.append(
+            f"| {r['method']} | {q['vqff_ms_all_frames']:.2f} | {q['vqff_with_masks_ms_all_frames']:.2f} | "
+            f"{q['render_ms_all_frames']:.0f} | {q['speedup']:.0f}x ({q['speedup_with_masks']:.0f}x with masks) | "
+            f"{q['same_best_scale_fraction']:.2f} |"
+        )
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--load-config", type=Path, nargs="+", required=True)
+    parser.add_argument("--downscale", type=float, default=1.0, help="render at 1/N of the dataset resolution")
+    parser.add_argument("--batch-size", type=int, default=16, help="frames per global-quantization batch")
+    parser.add_argument("--codebook-size", type=int, default=None, help="fixed K (default: the quantizer's)")
+    parser.add_argument("--repeats", type=int, default=5, help="timed repeats of the VQ-FF query (best kept)")
+    parser.add_argument("--work-dir", type=Path, default=Path("bench_out/export"))
+    parser.add_argument("--output", type=Path, default=None)
+    parser.add_argument("--quiet", action="store_true")
+    args = parser.parse_args()
+    reports = [bench_run(Path(c), args) for c in args.load_config]
+    device = torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu"
+    result = {"device": device, "torch": torch.__version__, "runs": reports}
+    if args.output is not None:
+        args.output.parent.mkdir(parents=True, exist_ok=True)
+        args.output.write_text(json.dumps(result, indent=2))
+    print(markdown(reports, device))
+    sys.stdout.flush()
+
+
+if __name__ == "__main__":
+    main()
