@@ -1,0 +1,144 @@
+"""splatfacto as ``vqff-edit-splatfacto`` runs it: unchanged on CUDA, and on any other device too.
+
+On CUDA (rasterizer ``auto`` or ``gsplat``) :meth:`EditSplatfactoModel.get_outputs` is splatfacto's own. Elsewhere
+(``--machine.device-type cpu``, tests, the benchmark's CPU preset) it renders through the pure-torch rasterizer of
+:func:`vqff_ns.render.rasterize` (gsplat's math), with splatfacto's camera handling (camera optimizer, crop box,
+resolution schedule, SH degree schedule, densification hooks) re-stated around it, since splatfacto's
+``get_outputs`` moves its intrinsics to CUDA. The model adds no parameters: a plain ``splatfacto`` checkpoint loads
+into it, which is what editing on top of an existing run needs. LPIPS is built on first use (no download at
+construction; see :class:`vqff_ns.models.langsplat.LazyLPIPS`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
+from nerfstudio.cameras.cameras import Cameras
+from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoModelConfig
+from torch import Tensor
+from torch.nn import Parameter
+
+
+@dataclass
+class EditSplatfactoModelConfig(SplatfactoModelConfig):
+    """splatfacto on any device (gsplat on CUDA, the pure-torch rasterizer elsewhere)."""
+
+    _target: type = field(default_factory=lambda: EditSplatfactoModel)
+    """Model class to instantiate."""
+    rasterize_backend: Literal["auto", "gsplat", "torch"] = "auto"
+    """Rasterizer: auto (splatfacto's gsplat call on CUDA, the pure-torch one elsewhere), gsplat, or torch."""
+    torch_chunk_elements: int = 1 << 21
+    """Torch rasterizer: pixel-Gaussian pairs per compositing step (bounds its memory)."""
+
+
+class EditSplatfactoModel(SplatfactoModel):
+    """See the module docstring."""
+
+    config: EditSplatfactoModelConfig
+
+    def populate_modules(self) -> None:
+        from vqff_ns.models.langsplat import _lazy_lpips
+
+        # splatfacto puts seed colours on the GPU with .cuda(); give it none and set them here, on the CPU.
+        seed_points, seed_colors = self.seed_points, None
+        if seed_points is not None and not self.config.random_init and seed_points[1].shape[0] > 0:
+            seed_colors = seed_points[1]
+            self.seed_points = (seed_points[0], seed_points[1][:0])
+        with _lazy_lpips():
+            super().populate_modules()
+        self.seed_points = seed_points
+        if seed_colors is not None:
+            rgb = seed_colors.float() / 255
+            features_dc = RGB2SH(rgb) if self.config.sh_degree > 0 else torch.logit(rgb, eps=1e-10)
+            self.gauss_params["features_dc"] = Parameter(features_dc)
+            self.gauss_params["features_rest"] = Parameter(torch.zeros_like(self.gauss_params["features_rest"]))
+
+    def _uses_gsplat(self) -> bool:
+        from vqff_ns.render.rasterize import resolve_backend
+
+        return resolve_backend(self.config.rasterize_backend, self.means.device) == "gsplat"
+
+    def get_outputs(self, camera: Cameras) -> dict[str, Tensor | list]:
+        """splatfacto's outputs (rgb, depth, accumulation, background), rendered with gsplat or the torch rasterizer."""
+        if not isinstance(camera, Cameras):
+            raise ValueError(f"get_outputs takes a nerfstudio Cameras, got {type(camera).__name__}")
+        if self._uses_gsplat():
+            return super().get_outputs(camera)
+        from vqff_ns.render.cameras import world_to_camera
+        from vqff_ns.render.rasterize import rasterize
+
+        if self.training:
+            if camera.shape[0] != 1:
+                raise ValueError(f"training renders one camera at a time, got {camera.shape[0]}")
+            camera_to_worlds = self.camera_optimizer.apply_to_camera(camera)
+        else:
+            camera_to_worlds = camera.camera_to_worlds
+        crop_ids = None
+        if self.crop_box is not None and not self.training:
+            crop_ids = self.crop_box.within(self.means).squeeze()
+            if crop_ids.sum() == 0:
+                return self.get_empty_outputs(
+                    int(camera.width.item()), int(camera.height.item()), self.background_color
+                )
+
+        def crop(x: Tensor) -> Tensor:
+            return x if crop_ids is None else x[crop_ids]
+
+        scale = self._get_downscale_factor()
+        camera.rescale_output_resolution(1 / scale)
+        viewmats = world_to_camera(camera_to_worlds.to(self.device))
+        Ks = camera.get_intrinsics_matrices().to(self.device)
+        W, H = int(camera.width.item()), int(camera.height.item())
+        self.last_size = (H, W)
+        camera.rescale_output_resolution(scale)
+        if self.config.rasterize_mode not in ("antialiased", "classic"):
+            raise ValueError(f"unknown rasterize_mode {self.config.rasterize_mode!r}; use 'classic' or 'antialiased'")
+        render_mode = "RGB+ED" if self.config.output_depth_during_training or not self.training else "RGB"
+        colors = torch.cat((crop(self.features_dc)[:, None, :], crop(self.features_rest)), dim=1)
+        sh_degree = None
+        if self.config.sh_degree > 0:
+            sh_degree = min(self.step // self.config.sh_degree_interval, self.config.sh_degree)
+        else:
+            colors = torch.sigmoid(colors).squeeze(1)
+        render, alpha, self.info = rasterize(
+            means=crop(self.means),
+            quats=crop(self.quats),
+            scales=torch.exp(crop(self.scales)),
+            opacities=torch.sigmoid(crop(self.opacities)).squeeze(-1),
+            colors=colors,
+            viewmats=viewmats,
+            Ks=Ks,
+            width=W,
+            height=H,
+            backend="torch",
+            near_plane=0.01,
+            far_plane=1e10,
+            render_mode=render_mode,  # type: ignore[arg-type]
+            sh_degree=sh_degree,
+            absgrad=self.strategy.absgrad,
+            rasterize_mode=self.config.rasterize_mode,
+            chunk_elements=self.config.torch_chunk_elements,
+        )
+        if self.training:
+            self.strategy.step_pre_backward(
+                self.gauss_params, self.optimizers, self.strategy_state, self.step, self.info
+            )
+        background = self._get_background_color()
+        rgb = torch.clamp(render[..., :3] + (1 - alpha) * background, 0.0, 1.0)
+        if self.config.use_bilateral_grid and self.training:
+            if camera.metadata is not None and "cam_idx" in camera.metadata:
+                rgb = self._apply_bilateral_grid(rgb, camera.metadata["cam_idx"], H, W)
+        depth = None
+        if render_mode == "RGB+ED":
+            depth = render[..., 3:4]
+            depth = torch.where(alpha > 0, depth, depth.detach().max()).squeeze(0)
+        if background.shape[0] == 3 and not self.training:
+            background = background.expand(H, W, 3)
+        return {
+            "rgb": rgb.squeeze(0),
+            "depth": depth,  # type: ignore[dict-item]
+            "accumulation": alpha.squeeze(0),
+            "background": background,
+        }
