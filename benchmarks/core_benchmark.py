@@ -28,8 +28,9 @@ import numpy as np
 import torch
 
 from vqff_ns import VQFeatureField
+from vqff_ns.eval.fidelity import FidelityAccumulator
+from vqff_ns.eval.metrics import generic_negatives as _generic_negatives
 from vqff_ns.eval.metrics import mask_iou
-from vqff_ns.quantize.local import normalize
 from vqff_ns.quantize.quantizer import FeatureSetInfo, FrameInput, QuantizerConfig, quantize_frames
 from vqff_ns.quantize.superpixels import SuperpixelConfig, patch_size_for_segments
 from vqff_ns.query.masks import QueryEngine
@@ -103,11 +104,11 @@ class StreamedScene:
 
 class Fidelity:
     """Per-scale mean cosine of decoded vs original maps (and of the paper's reference, each map's own spherical
-    mean), scored batch by batch from the batch's codebooks, so sampled maps are dropped as soon as they are used."""
+    mean), scored batch by batch from the batch's codebooks, so sampled maps are dropped as soon as they are used.
+    The metrics are ``vqff_ns.eval.fidelity``'s (what `ns-vqff eval` reports)."""
 
     def __init__(self, num_scales: int) -> None:
-        self.ours: list[list[float]] = [[] for _ in range(num_scales)]
-        self.reference: list[list[float]] = [[] for _ in range(num_scales)]
+        self.accumulator = FidelityAccumulator(num_scales)
 
     def add_batch(self, batch, names: list[str], originals: dict[int, np.ndarray]) -> None:
         for b, name in enumerate(batch.frame_names):
@@ -117,25 +118,18 @@ class Fidelity:
             feats = originals.pop(i)
             labels = batch.labels[b].astype(np.int64)
             for m in range(feats.shape[0]):
-                orig = normalize(torch.from_numpy(feats[m].astype(np.float32)))
                 codes = batch.tables["clip"][b, m].astype(np.int64)[labels]
-                dec = normalize(torch.from_numpy(batch.codebooks["clip"][m][codes].astype(np.float32)))
-                self.ours[m].append(float((dec * orig).sum(-1).mean()))
-                mean = normalize(orig.reshape(-1, orig.shape[-1]).sum(0))
-                self.reference[m].append(float((orig @ mean).mean()))
+                decoded = torch.from_numpy(batch.codebooks["clip"][m][codes].astype(np.float32))
+                self.accumulator.add_map(m, torch.from_numpy(feats[m].astype(np.float32)), decoded)
 
     def report(self) -> dict[str, list[float]]:
-        return {
-            "vqff": [statistics.fmean(v) for v in self.ours],
-            "reference_spherical_mean": [statistics.fmean(v) for v in self.reference],
-        }
+        r = self.accumulator.report()
+        return {"vqff": r["vqff_per_scale"], "reference_spherical_mean": r["reference_per_scale"]}
 
 
 def generic_negatives(scene: SyntheticScene, count: int = 4) -> np.ndarray:
     """Stand-ins for LERF's canonical phrases: fixed random unit vectors unrelated to the scene."""
-    rng = np.random.default_rng(1234)
-    neg = rng.normal(size=(count, scene.embeddings.shape[1])).astype(np.float32)
-    return neg / np.linalg.norm(neg, axis=1, keepdims=True)
+    return _generic_negatives(scene.embeddings.shape[1], count)
 
 
 def vqff_ious(vqff: VQFeatureField, scene: SyntheticScene, threshold: float) -> dict[str, float]:

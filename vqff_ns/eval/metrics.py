@@ -1,11 +1,19 @@
-"""Metrics shared by the demo, the benchmarks and `ns-vqff eval`: fidelity, IoU, dense (uncompressed) queries."""
+"""Metrics shared by the demo, the benchmarks and `ns-vqff eval`: fidelity, IoU, dense (uncompressed) queries,
+LERF's localization test (max-relevancy pixel in a box) and precision-recall curves.
+
+Pure functions on arrays; each has a hand-computed reference in ``tests/test_eval.py``.
+"""
 
 from __future__ import annotations
+
+import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 from jaxtyping import Bool, Float
 from numpy import ndarray
+from torch import Tensor
 
 from vqff_ns.quantize.local import normalize
 from vqff_ns.query.relevancy import relevancy
@@ -28,6 +36,22 @@ def cosine_similarity_maps(a: Float[ndarray, "... D"], b: Float[ndarray, "... D"
     return (ta * tb).sum(-1).numpy()
 
 
+def mean_cosine(a: Float[Tensor, "*P D"], b: Float[Tensor, "*P D"]) -> float:
+    """Mean over pixels of the cosine similarity of two maps of the same shape (the paper's fidelity measure)."""
+    if a.shape != b.shape:
+        raise ValueError(f"feature maps differ in shape: {tuple(a.shape)} vs {tuple(b.shape)}")
+    return float((normalize(a.float()) * normalize(b.float().to(a.device))).sum(-1).mean())
+
+
+def spherical_mean_reference(features: Float[Tensor, "*P D"]) -> float:
+    """The paper's reference for fidelity: every pixel replaced by the map's own spherical mean (normalized sum of
+    the normalized features), scored by mean cosine to the map. CLIP features of one view are highly correlated, so
+    this constant map already scores high; a quantizer has to beat it to show it keeps the map's structure."""
+    flat = normalize(features.float().reshape(-1, features.shape[-1]))
+    centre = normalize(flat.sum(0))
+    return float((flat @ centre).mean())
+
+
 def dense_query(
     features: Float[ndarray, "M H W D"],
     positive: Float[ndarray, " D"],
@@ -37,12 +61,109 @@ def dense_query(
 
     Returns (chosen scale index, max relevancy, relevancy map [H, W] at that scale).
     """
-    m, h, w, d = features.shape
-    flat = torch.as_tensor(np.asarray(features, dtype=np.float32)).reshape(m * h * w, d)
-    rel = relevancy(
-        flat, torch.as_tensor(positive, dtype=torch.float32), torch.as_tensor(negatives, dtype=torch.float32)
+    best, score, rel = dense_query_tensor(
+        torch.as_tensor(np.asarray(features, dtype=np.float32)),
+        torch.as_tensor(positive, dtype=torch.float32),
+        torch.as_tensor(negatives, dtype=torch.float32),
     )
-    rel = rel.reshape(m, h, w)
-    per_scale = rel.reshape(m, -1).amax(dim=1)
-    best = int(per_scale.argmax())
-    return best, float(per_scale[best]), rel[best].numpy()
+    return best, score, rel.numpy()
+
+
+def dense_query_tensor(
+    features: Float[Tensor, "M H W D"], positive: Float[Tensor, " D"], negatives: Float[Tensor, "Q D"]
+) -> tuple[int, float, Float[Tensor, "H W"]]:
+    """:func:`dense_query` on torch tensors, on the features' device (the relevancy map comes back on the CPU).
+
+    One scale at a time, so the working memory is one map (30 LERF scales at 270x480x512 are 8 GB in float32).
+    """
+    if features.ndim != 4:
+        raise ValueError(f"features must be [M, H, W, D], got {tuple(features.shape)}")
+    m, h, w, d = features.shape
+    positive, negatives = positive.to(features.device), negatives.to(features.device)
+    best, best_max, best_map = 0, -math.inf, None
+    for scale in range(m):
+        rel = relevancy(features[scale].reshape(h * w, d), positive, negatives)
+        top = float(rel.max())
+        if top > best_max:  # strictly greater: ties keep the lowest scale, as argmax does
+            best, best_max, best_map = scale, top, rel
+    return best, best_max, best_map.reshape(h, w).cpu()
+
+
+# ---------------------------------------------------------------------- localization (LERF's protocol)
+def max_relevancy_pixel(rel: Float[ndarray, "H W"]) -> tuple[int, int]:
+    """(row, column) of the highest relevancy of a view. Ties (a VQ-FF is constant over a superpixel) resolve to the
+    lower median row and the lower median column of the tied pixels, as the paper's evaluation does."""
+    rel = np.asarray(rel)
+    if rel.ndim != 2 or rel.size == 0:
+        raise ValueError(f"a relevancy map must be a non-empty [H, W], got {rel.shape}")
+    ys, xs = np.nonzero(rel == rel.max())
+    return int(np.sort(ys)[(len(ys) - 1) // 2]), int(np.sort(xs)[(len(xs) - 1) // 2])
+
+
+def pixel_in_box(pixel: tuple[int, int], box: tuple[float, float, float, float]) -> bool:
+    """Whether the centre of pixel (row, column) lies in ``box = (x0, y0, x1, y1)`` (continuous image coordinates,
+    pixel (r, c) covers [c, c + 1) x [r, r + 1); edges inclusive)."""
+    y, x = pixel
+    x0, y0, x1, y1 = box
+    return x0 <= x + 0.5 <= x1 and y0 <= y + 0.5 <= y1
+
+
+def mask_box(mask: Bool[ndarray, "H W"]) -> tuple[float, float, float, float] | None:
+    """Bounding box (x0, y0, x1, y1) of a mask in continuous coordinates (covers its pixels fully); None if empty."""
+    ys, xs = np.nonzero(mask)
+    if len(ys) == 0:
+        return None
+    return float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)
+
+
+@dataclass
+class PRCurve:
+    """Precision and recall of detections kept at each confidence threshold (highest first)."""
+
+    thresholds: Float[ndarray, " T"]
+    """Distinct confidences, descending; at thresholds[t] every detection with confidence >= it is kept."""
+    precision: Float[ndarray, " T"]
+    """True positives / kept detections."""
+    recall: Float[ndarray, " T"]
+    """True positives / ground-truth positives."""
+    average_precision: float
+    """Sum over thresholds of (recall step) x precision (no interpolation; sklearn's definition)."""
+
+    def to_dict(self) -> dict[str, object]:
+        return {
+            "thresholds": self.thresholds.tolist(),
+            "precision": self.precision.tolist(),
+            "recall": self.recall.tolist(),
+            "average_precision": self.average_precision,
+        }
+
+
+def precision_recall(scores: Float[ndarray, " Q"], hits: Bool[ndarray, " Q"], num_positives: int) -> PRCurve:
+    """PR curve of one detection per query, LERF-style: a query's detection is its max-relevancy pixel with the max
+    relevancy as confidence; it is a true positive when the pixel lies in the query's box (``hits``). Queries of a
+    phrase absent from the view have ``hits`` False and count only as detections. Equal confidences enter together.
+    """
+    scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+    hits = np.asarray(hits, dtype=bool).reshape(-1)
+    if scores.shape != hits.shape:
+        raise ValueError(f"{scores.shape[0]} scores but {hits.shape[0]} hit flags")
+    if num_positives < 1:
+        raise ValueError("a precision-recall curve needs at least one ground-truth box (num_positives >= 1)")
+    if int(hits.sum()) > num_positives:
+        raise ValueError(f"{int(hits.sum())} hits cannot exceed the {num_positives} ground-truth positives")
+    order = np.argsort(-scores, kind="stable")
+    s, h = scores[order], hits[order]
+    tp, kept = np.cumsum(h), np.arange(1, len(h) + 1)
+    last = np.r_[np.nonzero(np.diff(s))[0], len(s) - 1] if len(s) else np.zeros(0, dtype=int)
+    precision = tp[last] / kept[last]
+    recall = tp[last] / num_positives
+    ap = float(np.sum(np.diff(np.r_[0.0, recall]) * precision))
+    return PRCurve(s[last], precision.astype(np.float64), recall.astype(np.float64), ap)
+
+
+def generic_negatives(dim: int, count: int = 4, seed: int = 1234) -> Float[ndarray, "Q D"]:
+    """Stand-ins for LERF's canonical phrases when features come from no text encoder: fixed random unit vectors
+    unrelated to the scene (the same ones every run)."""
+    rng = np.random.default_rng(seed)
+    neg = rng.normal(size=(count, dim)).astype(np.float32)
+    return neg / np.linalg.norm(neg, axis=1, keepdims=True)

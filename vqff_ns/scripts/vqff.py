@@ -17,6 +17,7 @@ from rich.console import Console
 from rich.table import Table
 
 from vqff_ns.eqa.cli import EQABatch, SelectFrames
+from vqff_ns.eval.cli import Eval
 from vqff_ns.lifting.cli import Composite
 
 CONSOLE = Console(width=120)
@@ -444,6 +445,7 @@ Commands = Union[
     Annotated[EQABatch, tyro.conf.subcommand("eqa-batch")],
     Annotated[Synth, tyro.conf.subcommand("synth")],
     Annotated[Composite, tyro.conf.subcommand("composite")],
+    Annotated[Eval, tyro.conf.subcommand("eval")],
     Annotated[Demo, tyro.conf.subcommand("demo")],
 ]
 

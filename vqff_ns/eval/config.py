@@ -1,0 +1,195 @@
+"""Configuration of `ns-vqff eval` (cheap to import: the CLI module loads only this).
+
+Defaults are the paper's protocol: 20 views per sequence at stride N/20, patch sizes 2-32 and 64-8192 superpixels
+in the local quantization ablation, LERF's localization test.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+PAPER_VIEWS_PER_SEQUENCE = 20
+"""n in the paper's sampling stride s = floor(N / n)."""
+PAPER_PATCH_SIZES: tuple[int, ...] = (2, 4, 8, 12, 16, 20, 24, 32)
+"""Patch sizes of the paper's sweep."""
+PAPER_N_SUPERPIXELS: tuple[int, ...] = (8192, 4096, 2048, 1024, 512, 256, 128, 64)
+"""Superpixel counts of the paper's sweep."""
+
+
+@dataclass
+class AblationConfig:
+    """Superpixel vs patch local quantization sweep (defaults are the paper's)."""
+
+    enabled: bool = True
+    """Run the ablation."""
+    patch_sizes: list[int] = field(default_factory=lambda: list(PAPER_PATCH_SIZES))
+    """Patch sizes p of the patch-grid baseline."""
+    n_superpixels: list[int] = field(default_factory=lambda: list(PAPER_N_SUPERPIXELS))
+    """Target superpixel counts (SLIC's n_segments)."""
+    compactness: float = 5.0
+    """SLIC compactness (the quantizer's default)."""
+    superpixel_backend: Literal["skimage", "fast-slic", "auto"] = "skimage"
+    """Superpixel implementation (as the quantizer's)."""
+    scales: list[int] | None = None
+    """Scale indices to ablate in every feature set (default: all scales, as the paper)."""
+    lpips: bool = True
+    """Also compute LPIPS of PCA visualizations when pretrained AlexNet weights are available."""
+
+    def validate(self) -> None:
+        if any(p < 1 for p in self.patch_sizes) or any(n < 1 for n in self.n_superpixels):
+            raise ValueError("ablation patch sizes and superpixel counts must be >= 1")
+        if self.compactness <= 0:
+            raise ValueError(f"ablation compactness must be > 0, got {self.compactness}")
+
+
+@dataclass
+class LocalizationConfig:
+    """Localization in LERF's protocol; ground truth from the synthetic scene or LERF's annotation layout."""
+
+    mode: Literal["auto", "require", "off"] = "auto"
+    """'auto': run when ground-truth boxes are available; 'require': fail without them; 'off': skip."""
+    lerf_dir: Path | None = None
+    """A scene folder of LERF's localization annotations (keyframes.json + <i>_rgb.json labelme boxes)."""
+    synthetic_gt: Path | None = None
+    """A synthetic scene written by `ns-vqff synth` (scene.json, instances/): its objects' boxes in every view."""
+    views: Literal["sampled", "all"] = "sampled"
+    """Synthetic ground truth: query the fidelity views (stride N/20) or every frame."""
+    min_pixels: int = 20
+    """Synthetic ground truth: an object covering fewer feature pixels in a view is neither a box nor absent."""
+    query_absent: bool | None = None
+    """Also query phrases absent from a view (each detection a false positive). Default: on for synthetic ground
+    truth (it is complete), off for LERF's (views are not labelled exhaustively)."""
+    feature_set: str | None = None
+    """Feature set to query (default: the VQ-FF's first)."""
+    embeddings: Path | None = None
+    """.npz of phrase -> [D] embedding, for features from no recorded text encoder (default: the set's encoder)."""
+    negatives: Path | None = None
+    """.npy [Q, D] negatives (default: LERF's canonical phrases through the set's encoder, or fixed random unit
+    vectors as stand-ins when it has none)."""
+    downscale: float = 4.0
+    """LERF keyframes with --load-config: render at 1/downscale of render_width x render_height (1/4 gives the
+    annotations' 480x270 for LERF's 1920x1080)."""
+
+    def validate(self) -> None:
+        if self.mode not in ("auto", "require", "off"):
+            raise ValueError(f"--localization.mode must be 'auto', 'require' or 'off', got {self.mode!r}")
+        if self.lerf_dir is not None and self.synthetic_gt is not None:
+            raise ValueError("give --localization.lerf-dir or --localization.synthetic-gt, not both")
+        if self.min_pixels < 1:
+            raise ValueError(f"--localization.min-pixels must be >= 1, got {self.min_pixels}")
+        if self.downscale <= 0:
+            raise ValueError(f"--localization.downscale must be > 0, got {self.downscale}")
+
+
+@dataclass
+class SyntheticEvalConfig:
+    """The scene ``--synthetic`` generates and quantizes (defaults: the core benchmark's CPU scene)."""
+
+    num_frames: int = 32
+    """Frames on the camera orbit."""
+    height: int = 120
+    """Image and feature-map height."""
+    width: int = 160
+    """Image and feature-map width."""
+    num_scales: int = 8
+    """Feature scales (LERF has 30)."""
+    feature_dim: int = 512
+    """Dimension of the random instance embeddings (CLIP ViT-B: 512)."""
+    noise: float = 0.4
+    """Norm of the per-pixel Gaussian noise (cosine to the clean map about 1 / sqrt(1 + noise^2) = 0.93)."""
+    num_objects: int = 5
+    """Objects in the room (the phrases of the localization test)."""
+    seed: int = 0
+    """Scene seed."""
+    n_superpixels: int = 1024
+    """Superpixels per frame (the paper's default)."""
+    compactness: float = 5.0
+    """SLIC compactness."""
+    alpha: float = 0.05
+    """Global codebook fraction (the paper's default)."""
+    batch_size: int = 16
+    """Frames per global quantization batch (the paper's B)."""
+    feature_device: str | None = None
+    """Device that generates the maps (default: --device)."""
+
+
+@dataclass
+class EvalConfig:
+    """What to evaluate and how much of the paper's protocol to run (defaults are the paper's)."""
+
+    output_dir: Path = Path("eval")
+    """Where report.json, report.md and plots/ go (and the synthetic scene's .vqff)."""
+    vqff: Path | None = None
+    """The .vqff file to evaluate (not with --synthetic)."""
+    features_dir: Path | None = None
+    """Original maps: the <image stem>.npy files the VQ-FF was quantized from."""
+    images_dir: Path | None = None
+    """RGB frames of --features-dir (default: the folder recorded in the VQ-FF)."""
+    set_name: str | None = None
+    """Feature set of the VQ-FF that --features-dir holds (default: its first)."""
+    load_config: Path | None = None
+    """Original maps rendered fresh: config.yml of the run the VQ-FF was exported from."""
+    synthetic: bool = False
+    """Generate the synthetic scene, quantize it, and evaluate against its ground-truth maps and boxes."""
+    scene: SyntheticEvalConfig = field(default_factory=SyntheticEvalConfig)
+    """The --synthetic scene."""
+    num_views: int = PAPER_VIEWS_PER_SEQUENCE
+    """Views scored for fidelity and the ablation, at stride floor(N / num_views) (paper: 20)."""
+    alpha_sweep: list[float] = field(default_factory=list)
+    """Re-quantize at these alphas for the fidelity-vs-codebook-size plot (each is a full pass over the frames;
+    the paper has no such sweep, so none by default)."""
+    keep_sweep_files: bool = False
+    """Keep the re-quantized .vqff files of --alpha-sweep under output-dir/sweep/."""
+    ablation: AblationConfig = field(default_factory=AblationConfig)
+    """Superpixel vs patch local quantization."""
+    localization: LocalizationConfig = field(default_factory=LocalizationConfig)
+    """LERF-protocol localization."""
+    query_repeats: int = 5
+    """Repeats of the timed VQ-FF query (the median is reported)."""
+    device: str = "cpu"
+    """Device for scoring, quantization, queries and LPIPS ('cpu', 'cuda')."""
+    plots: bool = True
+    """Write PNG plots (matplotlib)."""
+
+    def validate(self) -> None:
+        """Clear errors for contradictory or missing inputs (the CLI turns them into one line)."""
+        if self.synthetic:
+            if self.vqff or self.features_dir or self.load_config:
+                raise ValueError(
+                    "--synthetic makes its own VQ-FF and maps: leave out --vqff/--features-dir/--load-config"
+                )
+        else:
+            if self.vqff is None:
+                raise ValueError("give --vqff FILE with --features-dir or --load-config, or use --synthetic")
+            if not Path(self.vqff).is_file():
+                raise FileNotFoundError(f"VQ-FF file not found: {self.vqff}")
+            if (self.features_dir is None) == (self.load_config is None):
+                raise ValueError(
+                    "give the original maps of the VQ-FF with exactly one of --features-dir (precomputed .npy maps) "
+                    "or --load-config (a trained run, rendered fresh)"
+                )
+            if self.features_dir is not None and not Path(self.features_dir).is_dir():
+                raise FileNotFoundError(f"features directory not found: {self.features_dir}")
+            if self.load_config is not None and not Path(self.load_config).is_file():
+                raise FileNotFoundError(f"run config not found: {self.load_config}")
+        if self.num_views < 1:
+            raise ValueError(f"--num-views must be >= 1, got {self.num_views}")
+        if any(not 0 < a <= 1 for a in self.alpha_sweep):
+            raise ValueError(f"--alpha-sweep values must be in (0, 1], got {self.alpha_sweep}")
+        if self.query_repeats < 1:
+            raise ValueError(f"--query-repeats must be >= 1, got {self.query_repeats}")
+        self.ablation.validate()
+        self.localization.validate()
+        loc = self.localization
+        if loc.lerf_dir is not None and not Path(loc.lerf_dir).is_dir():
+            raise FileNotFoundError(f"LERF annotation folder not found: {loc.lerf_dir}")
+        if loc.synthetic_gt is not None and not (Path(loc.synthetic_gt) / "scene.json").is_file():
+            raise FileNotFoundError(
+                f"{Path(loc.synthetic_gt) / 'scene.json'} not found: --localization.synthetic-gt "
+                "must be a scene written by `ns-vqff synth`"
+            )
+        for path in (loc.embeddings, loc.negatives):
+            if path is not None and not Path(path).is_file():
+                raise FileNotFoundError(f"file not found: {path}")

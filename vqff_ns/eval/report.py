@@ -1,0 +1,312 @@
+"""The evaluation report: JSON, and a Markdown summary that puts each of our numbers next to the paper's.
+
+The paper's numbers are a data table (:data:`PAPER`), each entry with the table or section it comes from (labels
+are those of the paper's LaTeX source, numbers in brackets the order of the tables in it). Localization and the
+local-quantization ablation are figures in the paper (curves, no printed numbers): the report quotes their
+findings instead.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+PAPER: dict[str, dict[str, Any]] = {
+    "fidelity": {
+        "source": "Table 2 (tab:lerf_comparison), Sec. 5 'Global Quantization': mean cosine of quantized vs "
+        "original feature maps over all scales, views at stride N/20, 14 LERF scenes",
+        "rows": {
+            "LERF (Clip)": {"reference": 0.941, "vqff": 0.995},
+            "LERF (Dino)": {"reference": 0.896, "vqff": 0.977},
+            "LangSplat (Clip)": {"reference": 0.556, "vqff": 0.902},
+        },
+    },
+    "memory_mb_per_frame": {
+        "source": "Table 4 (tab:memory_usage): memory footprint, MB per frame",
+        "rows": {
+            "LERF (Clip)": {"codebook_mb": 2.891, "indices_mb": 5.251, "combined_mb": 8.142},
+            "LERF (Dino)": {"codebook_mb": 0.072, "indices_mb": 0.175, "combined_mb": 0.247},
+            "LangSplat (Clip)": {"codebook_mb": 0.288, "indices_mb": 0.514, "combined_mb": 0.802},
+        },
+    },
+    "bits_per_dim": {
+        "source": "Sec. 5 'Performance' (text): codebook bits/dim",
+        "rows": {"LERF (Clip)": 17.62, "LERF (Dino)": 17.95, "LangSplat (Clip)": 13.21},
+    },
+    "quantize_seconds_per_frame": {
+        "source": "Table 3 (tab:render_time): per-frame quantization time (rendering included), seconds",
+        "rows": {"LERF": 6.748, "LangSplat": 0.567},
+    },
+    "quantize_seconds_per_scene": {
+        "source": "Sec. 5 'Performance' (text): average time to quantize a scene (LERF 6m45s, LangSplat 34s)",
+        "rows": {"LERF": 405.0, "LangSplat": 34.0},
+    },
+    "ablation": {
+        "source": "Sec. 5 'Local Quantization', Fig. 5 (fig:feature_quant_metrics) and supplement Sec. C-D figures",
+        "patch_sizes": [2, 4, 8, 12, 16, 20, 24, 32],
+        "n_superpixels": [8192, 4096, 2048, 1024, 512, 256, 128, 64],
+        "views_per_sequence": 20,
+        "finding": "superpixel and patch quantization give about the same cosine; superpixels give clearly lower "
+        "LPIPS of PCA visualizations (LERF CLIP, LERF DINO); for LangSplat superpixels are slightly better in "
+        "cosine too. Figures only, no printed numbers.",
+    },
+    "localization": {
+        "source": "Sec. 5 'Object Detection', Fig. 7 (fig:object_detection_metrics): precision-recall on the "
+        "LERF object localization annotations, LERF's max-relevancy measure",
+        "finding": "the VQ-FF slightly exceeds querying LERF's rendered field in precision at a fixed recall "
+        "(denoising) and is on par with LangSplat. Curves only, no printed numbers.",
+    },
+}
+
+PAPER_METHODS = ("LERF", "LangSplat")
+
+
+def paper_method(vqff_metadata: dict[str, Any], synthetic: bool) -> tuple[str | None, str]:
+    """Which of the paper's renderers a file corresponds to, and why: the exporting model's class (``method`` in
+    the file's metadata), or LERF for the synthetic scene (a LERF-like multi-scale CLIP field)."""
+    if synthetic:
+        return "LERF", "synthetic scene: ground-truth multi-scale CLIP-like maps, compared with the paper's LERF rows"
+    method = str(vqff_metadata.get("method", ""))
+    if "langsplat" in method.lower():
+        return "LangSplat", f"exported from {method}"
+    if "lerf" in method.lower():
+        return "LERF", f"exported from {method}"
+    return None, f"source model {method or 'unknown'}: no matching row in the paper"
+
+
+def paper_row(method: str | None, set_name: str) -> str | None:
+    """The paper's table row for a feature set of a method: '<method> (Dino)' for DINO sets, else '(Clip)'."""
+    if method is None:
+        return None
+    row = f"{method} ({'Dino' if 'dino' in set_name.lower() else 'Clip'})"
+    return row if row in PAPER["fidelity"]["rows"] else None
+
+
+def write_json(path: Path, report: dict[str, Any]) -> Path:
+    from vqff_ns.vqff import write_atomic
+
+    write_atomic(Path(path), json.dumps(report, indent=2, default=_json_default).encode())
+    return Path(path)
+
+
+def _json_default(value: Any) -> Any:
+    import numpy as np
+
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"{type(value).__name__} is not JSON serializable")
+
+
+def _f(value: Any, digits: int = 3) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, int | float):
+        return f"{value:.{digits}f}"
+    return str(value)
+
+
+def _table(header: list[str], rows: list[list[str]]) -> list[str]:
+    lines = ["| " + " | ".join(header) + " |", "| " + " | ".join("---" for _ in header) + " |"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return lines
+
+
+def markdown(report: dict[str, Any]) -> str:
+    """The Markdown summary of a report made by :func:`vqff_ns.eval.run.run_eval`."""
+    out: list[str] = [f"# ns-vqff eval: {report['input']['description']}", ""]
+    out += [
+        f"- VQ-FF: `{report['input'].get('vqff')}`; original maps: {report['input']['originals']}",
+        f"- machine: {report['machine']['summary']}; command: `{report['command']}`",
+        f"- views: {len(report['views'])} of {report['num_frames']} frames at stride "
+        f"{report['view_stride']} (the paper's N/20)",
+        f"- paper rows: {report['paper_method']['reason']}",
+        "",
+    ]
+    method = report["paper_method"]["name"]
+
+    out += ["## Feature-map fidelity (mean cosine, decoded vs original)", ""]
+    out += [f"Paper: {PAPER['fidelity']['source']}.", ""]
+    rows = []
+    for name, fid in report["fidelity"].items():
+        prow = paper_row(method, name)
+        paper = PAPER["fidelity"]["rows"].get(prow or "", {})
+        rows.append(
+            [
+                name,
+                str(len(fid["vqff_per_scale"])),
+                _f(fid["reference"]),
+                f"**{_f(fid['vqff'])}**",
+                prow or "-",
+                _f(paper.get("reference")),
+                _f(paper.get("vqff")),
+            ]
+        )
+    out += _table(
+        [
+            "feature set",
+            "scales",
+            "reference (ours)",
+            "VQ-FF (ours)",
+            "paper row",
+            "reference (paper)",
+            "VQ-FF (paper)",
+        ],
+        rows,
+    )
+    for name, fid in report["fidelity"].items():
+        per = fid["vqff_per_scale"]
+        ref = fid["reference_per_scale"]
+        out += [
+            "",
+            f"Per scale, `{name}` (scale index: VQ-FF / reference): "
+            + ", ".join(f"{m}: {a:.3f} / {b:.3f}" for m, (a, b) in enumerate(zip(per, ref, strict=True))),
+        ]
+    sweep = report.get("codebook_sweep") or {}
+    if any(sweep.values()):
+        out += [
+            "",
+            "Fidelity vs codebook size (re-quantized at other alpha; codes per map = codebook per scale / N):",
+            "",
+        ]
+        rows = [
+            [name, _f(p["alpha"], 3), _f(p["codes_per_map"], 1), _f(p["cosine"])]
+            for name, points in sweep.items()
+            for p in points
+        ]
+        out += _table(["feature set", "alpha", "codes per map", "VQ-FF cosine"], rows)
+
+    out += [
+        "",
+        "## Memory per frame (MB)",
+        "",
+        f"Paper: {PAPER['memory_mb_per_frame']['source']}; bits/dim: {PAPER['bits_per_dim']['source']}.",
+        "",
+    ]
+    rows = []
+    mem = report["memory"]
+    for name, m in mem["sets"].items():
+        prow = paper_row(method, name)
+        paper = PAPER["memory_mb_per_frame"]["rows"].get(prow or "", {})
+        bits = PAPER["bits_per_dim"]["rows"].get(prow or "")
+        rows.append(
+            [
+                name,
+                f"{_f(m['codebook_mb'])} / {_f(paper.get('codebook_mb'))}",
+                f"{_f(m['indices_mb'])} / {_f(paper.get('indices_mb'))}",
+                f"**{_f(m['combined_mb'])}** / {_f(paper.get('combined_mb'))}",
+                f"{_f(m['index_bits_per_scale'], 2)}, {_f(m['index_bits_total'], 2)} / {_f(bits, 2)}",
+                f"{m['codebook_size']:,}",
+                _f(m["uncompressed_float32_mb"], 1),
+            ]
+        )
+    out += _table(
+        [
+            "feature set",
+            "codebook (ours / paper)",
+            "indices (ours / paper)",
+            "combined (ours / paper)",
+            "bits: per scale, all scales (ours) / paper",
+            "codes",
+            "uncompressed float32",
+        ],
+        rows,
+    )
+    out += [
+        "",
+        f"File total {mem['total_mb_per_frame']:.3f} MB per frame. Our indices = tables + label map + superpixel "
+        "counts (one label map per frame, shared by all scales and sets; the paper stores dense index maps). "
+        "The paper does not define bits/dim; ours are log2 of the largest per-scale codebook (bits a table entry "
+        "needs) and log2 of the whole codebook.",
+    ]
+
+    out += ["", "## Timings", ""]
+    t = report["timings"]
+    rows = []
+    if t.get("quantize_seconds_per_frame") is not None:
+        paper_frame = PAPER["quantize_seconds_per_frame"]["rows"].get(method or "")
+        paper_scene = PAPER["quantize_seconds_per_scene"]["rows"].get(method or "")
+        rows.append(["quantization, s per frame", _f(t["quantize_seconds_per_frame"], 4), _f(paper_frame, 3)])
+        rows.append(["quantization, s per scene", _f(t["quantize_seconds"], 2), _f(paper_scene, 0)])
+        for stage, seconds in t.get("quantize_stages_seconds", {}).items():
+            rows.append([f"- {stage}, s per frame", _f(seconds / report["num_frames"], 4), "-"])
+    if t.get("source_seconds_per_view") is not None:
+        rows.append(
+            [
+                f"original maps ({report['input']['originals_kind']}), s per view",
+                _f(t["source_seconds_per_view"], 4),
+                "-",
+            ]
+        )
+    if t.get("vqff_query_seconds") is not None:
+        rows.append(["VQ-FF query, all frames, one phrase (ms)", _f(1e3 * t["vqff_query_seconds"], 2), "-"])
+    if t.get("dense_query_seconds_per_view") is not None:
+        rows.append(
+            [
+                "uncompressed query, one view, one phrase (ms); x N frames",
+                f"{1e3 * t['dense_query_seconds_per_view']:.2f}; {1e3 * t['dense_query_seconds_per_view'] * report['num_frames']:.1f}",
+                "-",
+            ]
+        )
+    if t.get("ablation_seconds") is not None:
+        rows.append(["ablation sweep, s", _f(t["ablation_seconds"], 1), "-"])
+    out += _table(["", "ours", "paper"], rows)
+    out += [
+        "",
+        f"Paper: {PAPER['quantize_seconds_per_frame']['source']}; {PAPER['quantize_seconds_per_scene']['source']}. "
+        "Our quantization time excludes making the maps (the paper's includes rendering them).",
+    ]
+
+    abl = report.get("ablation")
+    out += ["", "## Local quantization ablation: superpixel vs patch", ""]
+    if abl is None:
+        out += ["Not run (--ablation.enabled False)."]
+    else:
+        out += [f"Paper: {PAPER['ablation']['source']}. Finding: {PAPER['ablation']['finding']}", ""]
+        if not abl["lpips_available"]:
+            out += [f"LPIPS: {abl['lpips_message']}", ""]
+        for name, s in abl["sets"].items():
+            rows = [
+                ["patch", f"p = {r['patch_size']}", _f(r["codes_per_map"], 1), _f(r["cosine"]), _f(r["lpips"])]
+                for r in s["patch"]
+            ]
+            rows += [
+                ["superpixel", f"n = {r['n_superpixels']}", _f(r["codes_per_map"], 1), _f(r["cosine"]), _f(r["lpips"])]
+                for r in s["superpixel"]
+            ]
+            out += [f"`{name}`, scales {s['scales']}:", ""]
+            out += _table(
+                ["quantizer", "setting", "codes per map", "cosine (higher better)", "LPIPS (lower better)"], rows
+            )
+            out += [""]
+
+    loc = report.get("localization")
+    out += ["## Localization (LERF's protocol: max-relevancy pixel in a labelled box)", ""]
+    if loc is None or "skipped" in loc:
+        out += [f"Skipped: {loc['skipped'] if loc else 'off'}."]
+    else:
+        out += [
+            f"Paper: {PAPER['localization']['source']}. Finding: {PAPER['localization']['finding']}",
+            "",
+            f"Ground truth: {loc['ground_truth']}; {loc['num_queries']} queries ({loc['num_positives']} with a box) "
+            f"on {loc['num_views']} views; negatives: {loc['negatives']}.",
+            "",
+        ]
+        names = {"vqff": "VQ-FF (tables)", "dense": f"uncompressed maps ({report['input']['originals_kind']})"}
+        rows = [[names[m], _f(r["accuracy"]), _f(r["average_precision"])] for m, r in loc["methods"].items()]
+        out += _table(["method", "localization accuracy (LERF)", "average precision"], rows)
+    if report.get("plots"):
+        out += ["", "## Plots", ""]
+        out += [f"- {name}: `{path}`" for name, path in report["plots"].items()]
+    return "\n".join(out) + "\n"
+
+
+def write_markdown(path: Path, report: dict[str, Any]) -> Path:
+    from vqff_ns.vqff import write_atomic
+
+    write_atomic(Path(path), markdown(report).encode())
+    return Path(path)
