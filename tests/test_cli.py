@@ -143,7 +143,13 @@ def test_demo_finds_the_prompted_object_through_the_text_encoder(tmp_path):
     from vqff_ns.synthetic.demo import run_demo
 
     report = run_demo(
-        tmp_path / "demo", num_frames=8, n_superpixels=512, image_size=(72, 96), num_scales=3, progress=False
+        tmp_path / "demo",
+        field="none",  # the core engine on the ground-truth features; tests/test_pipeline.py trains fields
+        num_frames=8,
+        n_superpixels=512,
+        image_size=(72, 96),
+        num_scales=3,
+        progress=False,
     )
     assert report["encoder"]["model_name"] == "vqff-tiny-clip"
     assert report["mean_iou_vqff"] > 0.5

@@ -90,6 +90,8 @@ def build_lifting_scene(
     scene = SyntheticScene(scene_config, embeddings=dict(zip(names, text, strict=True)))
     data = scene.write(output_dir / "scene", write_features=True)
     if config.seed_points_stride > 0:
+        from vqff_ns.synthetic.pipeline import write_seed_points
+
         write_seed_points(scene, data, config.seed_points_stride)
     source = PrecomputedFeatures(data / "images", data / "features", set_name="clip")
     quantizer = QuantizerConfig(
@@ -112,41 +114,6 @@ def build_lifting_scene(
         progress=False,
     )
     return LiftingScene(data, path, list(scene.object_names), list(scene.instance_names))
-
-
-def write_seed_points(scene, data: Path, stride: int) -> Path:
-    """Back-projects every ``stride``-th pixel of every frame (ground-truth depth, image colour) into
-    ``data/sparse_pc.ply`` and names it in ``transforms.json`` (``ply_file_path``), as nerfstudio's COLMAP import does."""
-    import json
-
-    from vqff_ns.data.precomputed import load_image
-    from vqff_ns.synthetic import load_ground_truth
-    from vqff_ns.vqff import write_atomic
-
-    truth = load_ground_truth(data)
-    k = scene.intrinsics()
-    rows, cols = np.mgrid[0 : k["h"] : stride, 0 : k["w"] : stride]
-    directions = np.stack(
-        [(cols + 0.5 - k["cx"]) / k["fl_x"], -(rows + 0.5 - k["cy"]) / k["fl_y"], -np.ones(rows.shape)], -1
-    ).reshape(-1, 3)
-    points, colours = [], []
-    for i in range(scene.num_frames):
-        c2w = scene.camera_to_world(i)
-        depth = truth.depth(i)[rows, cols].reshape(-1, 1)
-        points.append(c2w[:3, 3] + depth * (directions @ c2w[:3, :3].T))
-        colours.append(load_image(data / "images" / f"{truth.frame_names[i]}.png")[rows, cols].reshape(-1, 3))
-    xyz, rgb = np.concatenate(points), np.concatenate(colours)
-    header = (
-        f"ply\nformat ascii 1.0\nelement vertex {len(xyz)}\nproperty float x\nproperty float y\nproperty float z\n"
-        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
-    )
-    body = "".join(f"{x:.5f} {y:.5f} {z:.5f} {r} {g} {b}\n" for (x, y, z), (r, g, b) in zip(xyz, rgb, strict=True))
-    path = data / "sparse_pc.ply"
-    write_atomic(path, (header + body).encode())
-    transforms = json.loads((data / "transforms.json").read_text())
-    transforms["ply_file_path"] = path.name
-    write_atomic(data / "transforms.json", json.dumps(transforms, indent=2).encode())
-    return path
 
 
 def instance_mask(data: Path, name: str, image_stem: str) -> np.ndarray:

@@ -355,50 +355,59 @@ class Synth:
 
 @dataclass
 class Demo:
-    """Synthetic scene -> quantize its ground-truth features -> query an object by name -> masks and overlays."""
+    """The whole pipeline on the synthetic scene: train a small field on CPU -> export -> query by prompt -> masks."""
 
     output_dir: Path = Path("demo")
-    """Where the scene, the .vqff file and the query outputs go."""
+    """Where the scene, the training run, the .vqff file and the query outputs go."""
     prompt: str | None = None
-    """Object to find (default: the scene's first object)."""
+    """Object to find (default: the scene's first object, 'cat')."""
+    field: Literal["langsplat", "lerf", "none"] = "langsplat"
+    """Field to train: vqff-langsplat (converges in minutes on a CPU), vqff-lerf (nerfacto needs GPU-scale training
+    to isolate objects), or none (quantize the ground-truth features: the core engine alone)."""
+    iterations: int | None = None
+    """Training iterations (default: 400 for langsplat, 600 for lerf)."""
     num_frames: int = 24
-    """Frames of the synthetic scene."""
-    n_superpixels: int = 1024
-    """Superpixels per frame (the paper's default; 256 is too coarse for the scene's small objects)."""
+    """Frames of the synthetic scene (a 90-degree arc)."""
+    downscale: float = 2.0
+    """Export renders at 1/downscale of the 72x96 images."""
+    n_superpixels: int = 512
+    """Superpixels per frame (the paper's 1024 is for larger images)."""
     threshold: float | None = None
     """Mask threshold; default 0.85 with random CLIP weights (everything is similar), 0.55 with pretrained."""
     clip_pretrained: str | None = None
     """open_clip pretrained tag or local checkpoint for a real text encoder (then --clip-model too)."""
     clip_model: str = "vqff-tiny-clip"
     """open_clip model name; the default is a tiny architecture that runs with random weights offline."""
-    device: str = "cpu"
-    """Device for quantization and query."""
+    device: Literal["cpu", "cuda"] = "cpu"
+    """Device for training, export and query."""
 
     def main(self) -> None:
         from vqff_ns.synthetic.demo import run_demo
 
+        iterations = self.iterations or {"langsplat": 400, "lerf": 600, "none": 0}[self.field]
         report = run_demo(
             self.output_dir,
             prompt=self.prompt,
+            field=self.field,
+            iterations=iterations,
             num_frames=self.num_frames,
+            downscale=self.downscale,
             n_superpixels=self.n_superpixels,
             device=self.device,
             clip_model=self.clip_model,
             clip_pretrained=self.clip_pretrained,
             threshold=self.threshold,
         )
-        table = Table(title=f"demo: '{report['prompt']}' on the synthetic scene")
+        table = Table(title=f"demo: '{report['prompt']}' on the synthetic scene ({self.field})")
         table.add_column("metric")
         table.add_column("value")
-        for key in (
-            "frames",
-            "mean_iou_vqff",
-            "mean_iou_uncompressed",
-            "mean_cosine_decoded",
-            "bytes_per_frame",
-            "query_ms",
-        ):
+        keys = ["frames", "map_size", "scales", "mean_iou_vqff", "mean_iou_without_vqff", "without_vqff"]
+        keys += [k for k in ("mean_iou_vqff_vs_field", "mean_cosine_decoded") if k in report]
+        keys += ["bytes_per_frame", "query_ms", *(["render_query_ms"] if "render_query_ms" in report else [])]
+        for key in keys:
             table.add_row(key, f"{report[key]:.4g}" if isinstance(report[key], float) else str(report[key]))
+        for key, seconds in report["timings_s"].items():
+            table.add_row(key, f"{seconds:.1f}")
         CONSOLE.print(table)
         CONSOLE.print(f"masks and overlays in {report['query_dir']}")
 

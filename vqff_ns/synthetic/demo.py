@@ -1,12 +1,17 @@
-"""`ns-vqff demo`: the core pipeline on the built-in synthetic scene, through the real text-encoder code.
+"""`ns-vqff demo`: the whole pipeline on the built-in synthetic scene, on a CPU, through the real code paths.
 
-1. Build the text encoder (tiny open_clip architecture with random weights offline; any open_clip model with
-   pretrained weights when given), embed the scene's instance names with it.
-2. Render the synthetic scene whose ground-truth features are those embeddings (blended across scales + noise),
-   write it as a nerfstudio dataset with per-image feature files.
-3. Quantize the features into a VQ-FF (``ns-vqff quantize`` code path), recording the encoder spec.
-4. Query an object by name (``ns-vqff query --prompt`` code path), write masks and overlays, and score them
-   against the ground-truth instance masks, next to the same query on the uncompressed maps.
+1. Build an open_clip text encoder (the tiny ``vqff-tiny-clip`` architecture with random weights offline; any
+   open_clip model with pretrained weights when given) and write the synthetic scene whose ground-truth features
+   are its embeddings of the instance names (:func:`vqff_ns.synthetic.pipeline.write_text_scene`).
+2. Train a small feature field on those features with nerfstudio's trainer (``--field lerf``: vqff-lerf on
+   nerfacto; ``langsplat``: vqff-langsplat on splats), as ``ns-train`` would, through the precomputed teacher.
+3. Export the run into a VQ-FF (``ns-vqff export`` code path: ``eval_setup``, render every training view's
+   multi-scale feature maps, superpixels on the rendered RGB, local + global quantization batch by batch).
+4. Query an object by name (``ns-vqff query --prompt`` code path), write masks and overlays, score them against
+   the ground-truth instance masks, and compare with getting the same relevancy by rendering every view from the
+   field (what LERF's viewer does): IoU and time of both.
+
+``--field none`` skips training: it quantizes the ground-truth features directly (the core engine alone).
 """
 
 from __future__ import annotations
@@ -14,7 +19,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -24,106 +29,200 @@ RANDOM_WEIGHTS_THRESHOLD = 0.85
 PRETRAINED_THRESHOLD = 0.55
 
 
+def _field_relevancy(source, vqff, positive, negatives, threshold: float):
+    """The query by rendering each view's maps at every scale (LERF's way), frame by frame.
+
+    Returns (seconds spent rendering and scoring, masks at the chosen scale, mean cosine of the VQ-FF's decoded
+    maps vs the rendered ones per frame).
+    """
+    import torch
+
+    from vqff_ns.eval.metrics import cosine_similarity_maps
+    from vqff_ns.query.relevancy import relevancy
+
+    name = next(iter(source.sets))
+    scales = source.sets[name].scales
+    pos = torch.as_tensor(positive, device=source.device)
+    neg = torch.as_tensor(negatives, device=source.device)
+    masks, cosines, seconds = [], [], 0.0
+    with torch.no_grad():
+        for i in range(source.num_frames):
+            t = time.perf_counter()
+            camera = source.cameras[i : i + 1].to(source.device)
+            maps = source.model.render_feature_scales(camera, scales, feature=name)
+            m, h, w, d = maps.shape
+            rel = relevancy(maps.reshape(-1, d), pos, neg).reshape(m, h, w)
+            best = int(rel.reshape(m, -1).amax(dim=1).argmax())
+            masks.append((rel[best] > threshold).cpu().numpy())
+            seconds += time.perf_counter() - t
+            rendered = maps.float().cpu().numpy()
+            cosines.append(
+                float(np.mean([cosine_similarity_maps(vqff.decode(i, k, name), rendered[k]).mean() for k in range(m)]))
+            )
+    return seconds, masks, cosines
+
+
 def run_demo(
     output_dir: Path,
     prompt: str | None = None,
+    field: Literal["lerf", "langsplat", "none"] = "langsplat",
+    iterations: int = 400,
     num_frames: int = 24,
-    n_superpixels: int = 1024,
+    image_size: tuple[int, int] = (72, 96),
+    num_scales: int = 4,
+    downscale: float = 2.0,
+    export_scales: int = 8,
+    n_superpixels: int = 512,
     device: str = "cpu",
     clip_model: str = "vqff-tiny-clip",
     clip_pretrained: str | None = None,
     threshold: float | None = None,
-    image_size: tuple[int, int] = (120, 160),
-    num_scales: int = 6,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Runs the demo and returns its report (also written to ``output_dir/report.json``)."""
-    import torch
+    """Runs the demo and returns its report (also written to ``output_dir/report.json``).
 
-    from vqff_ns.data.precomputed import PrecomputedFeatures
-    from vqff_ns.encoders import OpenCLIPEncoderConfig
+    Args:
+        field: the field to train ("lerf", "langsplat") or "none" to quantize the ground-truth features.
+        iterations: training iterations.
+        downscale: export renders at 1/downscale of the images (``ns-vqff export --downscale``).
+        export_scales: CLIP scales exported from a vqff-lerf field, evenly from 0 to 1.5 (LERF's 30 on a GPU).
+        n_superpixels: superpixels per frame (``--n-superpixels``).
+    """
     from vqff_ns.eval.metrics import cosine_similarity_maps, dense_query, mask_iou
-    from vqff_ns.quantize.quantizer import FeatureSetInfo, QuantizerConfig, quantize_frames
+    from vqff_ns.quantize.quantizer import QuantizerConfig
     from vqff_ns.quantize.superpixels import SuperpixelConfig
     from vqff_ns.query.io import write_query_outputs
     from vqff_ns.query.masks import QueryEngine
-    from vqff_ns.synthetic import SyntheticScene, SyntheticSceneConfig, load_ground_truth
+    from vqff_ns.synthetic import load_ground_truth
+    from vqff_ns.synthetic.pipeline import (
+        TextSceneConfig,
+        downsample_mask,
+        langsplat_trainer_config,
+        lerf_trainer_config,
+        score_masks,
+        train,
+        write_text_scene,
+    )
     from vqff_ns.vqff import write_atomic
 
+    if field not in ("lerf", "langsplat", "none"):
+        raise ValueError(f"unknown field {field!r}; choose lerf, langsplat or none")
     output_dir = Path(output_dir)
-    encoder = OpenCLIPEncoderConfig(model_name=clip_model, pretrained=clip_pretrained).setup(device=device)
     if threshold is None:
         threshold = RANDOM_WEIGHTS_THRESHOLD if clip_pretrained is None else PRETRAINED_THRESHOLD
-
-    config = SyntheticSceneConfig(
+    scene_config = TextSceneConfig(
         num_frames=num_frames,
-        image_height=image_size[0],
-        image_width=image_size[1],
+        image_size=image_size,
         num_scales=num_scales,
-        feature_dim=encoder.dim,
+        clip_model=clip_model,
+        clip_pretrained=clip_pretrained,
     )
-    names = SyntheticScene(config).instance_names
-    with torch.no_grad():
-        text = encoder.encode_text(names).float().cpu().numpy()
-    scene = SyntheticScene(config, embeddings=dict(zip(names, text, strict=False)))
-    prompt = prompt or scene.object_names[0]
-    if prompt not in scene.object_names:
-        raise ValueError(f"the synthetic scene has no object {prompt!r}; its objects are {scene.object_names}")
-    scene_dir = scene.write(output_dir / "scene", write_features=True)
-
-    source = PrecomputedFeatures(scene_dir / "images", scene_dir / "features", set_name="clip")
-    quant = QuantizerConfig(superpixels=SuperpixelConfig(n_superpixels=n_superpixels), device=device)
-    vqff_path = output_dir / "scene.vqff"
+    timings: dict[str, float] = {}
     t = time.perf_counter()
-    vqff = quantize_frames(
-        source.frame,
-        len(source),
-        {"clip": FeatureSetInfo(scales=[float(s) for s in scene.scales], encoder=encoder.spec())},
-        quant,
-        vqff_path,
-        metadata={"images_dir": str((scene_dir / "images").resolve())},
-        progress=progress,
-    )
-    quantize_s = time.perf_counter() - t
+    scene_dir = write_text_scene(scene_config, output_dir / "scene", device=device)
+    timings["scene_s"] = time.perf_counter() - t
+    truth = load_ground_truth(scene_dir)
+    prompt = prompt or truth.object_names[0]
+    if prompt not in truth.object_names:
+        raise ValueError(f"the synthetic scene has no object {prompt!r}; its objects are {truth.object_names}")
+    quantizer = QuantizerConfig(superpixels=SuperpixelConfig(n_superpixels=n_superpixels), device=device)
+    vqff_path = output_dir / "scene.vqff"
+    vqff_path.unlink(missing_ok=True)
+    source = None
+    if field == "none":
+        from vqff_ns.data.precomputed import PrecomputedFeatures
+        from vqff_ns.quantize.quantizer import FeatureSetInfo, quantize_frames
+
+        spec = json.loads((scene_dir / "encoder_spec.json").read_text())
+        features = PrecomputedFeatures(scene_dir / "images", scene_dir / "features", set_name="clip")
+        t = time.perf_counter()
+        vqff = quantize_frames(
+            features.frame,
+            len(features),
+            {"clip": FeatureSetInfo(scales=[float(s) for s in truth.scales], encoder=spec)},
+            quantizer,
+            vqff_path,
+            metadata={"images_dir": str((scene_dir / "images").resolve())},
+            progress=progress,
+        )
+        timings["quantize_s"] = time.perf_counter() - t
+    else:
+        from vqff_ns.export.exporter import ExportConfig, FieldFrameSource, export_pipeline, load_pipeline
+
+        t = time.perf_counter()
+        if field == "lerf":
+            trainer_config = lerf_trainer_config(scene_dir, output_dir / "outputs", iterations, device=device)
+        else:
+            trainer_config = langsplat_trainer_config(scene_dir, output_dir / "outputs", iterations, device=device)
+        run_config = train(trainer_config)
+        timings["train_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        pipeline, _, step = load_pipeline(run_config)
+        scales = None
+        if field == "lerf":
+            scales = np.linspace(0.0, 1.5, export_scales).tolist()
+        config = ExportConfig(
+            load_config=run_config, output=vqff_path, downscale=downscale, scales=scales, quantizer=quantizer
+        )
+        vqff, stats = export_pipeline(pipeline, config, progress=progress, job={"step": step})
+        timings["export_s"] = time.perf_counter() - t
+        timings.update({f"export_{k}_s": v for k, v in stats.stages.items()})
+        source = FieldFrameSource(pipeline, config)
 
     engine = QueryEngine(vqff, device=device)
     positive = engine.embed([prompt])[0]
     negatives = engine.embed(["object", "things", "stuff", "texture"])
     result = engine.query(positive, negatives, threshold=threshold)
     query_dir = write_query_outputs(result, vqff, output_dir / "query")
+    score = score_masks(result, scene_dir, prompt)
 
-    truth = load_ground_truth(scene_dir)
-    target = truth.instance_names.index(prompt)
-    ious, ious_dense, cosines = [], [], []
+    # The same query without the VQ-FF: on the rendered field (trained runs) or the uncompressed maps (none).
+    ious_dense, agreement, cosines = [], [], []
+    target = truth.instance_id(prompt)
+    if source is not None:
+        timings["render_query_s"], dense_masks, cosines = _field_relevancy(source, vqff, positive, negatives, threshold)
+    index = {name: i for i, name in enumerate(truth.frame_names)}
     for i in range(vqff.num_frames):
-        gt = scene.instance_ids_at_feature_resolution(i) == target
-        original = source.features(i)
-        _, _, rel = dense_query(original, positive, negatives)
-        # Each method is scored on the frames where the object is or where that method claims it (no shared filter
-        # that would hide one method's false positives).
-        if gt.any() or result.mask_area[i] > 0:
-            ious.append(mask_iou(result.mask(i), gt))
-        if gt.any() or (rel > threshold).any():
-            ious_dense.append(mask_iou(rel > threshold, gt))
-        cosines.append(
-            float(
-                np.mean([cosine_similarity_maps(vqff.decode(i, m), original[m]).mean() for m in range(vqff.num_scales)])
+        j = index[vqff.frame_names[i]]
+        if source is not None:
+            dense = dense_masks[i]
+            vq_mask = result.mask(i)
+            if dense.any() or vq_mask.any():
+                agreement.append(mask_iou(vq_mask, dense))
+        else:
+            original = np.asarray(truth.features(j), dtype=np.float32)
+            _, _, rel = dense_query(original, positive, negatives)
+            dense = rel > threshold
+            cosines.append(
+                float(
+                    np.mean(
+                        [cosine_similarity_maps(vqff.decode(i, m), original[m]).mean() for m in range(len(original))]
+                    )
+                )
             )
-        )
+        gt = downsample_mask(truth.instance_ids(j) == target, dense.shape)
+        if gt.any() or dense.any():
+            ious_dense.append(mask_iou(dense, gt))
+    query_s = result.timings["score_codebook"] + result.timings["gather_tables"]
     report = {
         "prompt": prompt,
+        "field": field,
+        "iterations": iterations if field != "none" else 0,
         "threshold": threshold,
-        "encoder": encoder.spec(),
+        "encoder": engine.feature_set.encoder,
         "frames": vqff.num_frames,
-        "frames_with_object": int(
-            sum(1 for i in range(vqff.num_frames) if (scene.instance_ids_at_feature_resolution(i) == target).any())
-        ),
-        "mean_iou_vqff": float(np.mean(ious)) if ious else 0.0,
-        "mean_iou_uncompressed": float(np.mean(ious_dense)) if ious_dense else 0.0,
-        "mean_cosine_decoded": float(np.mean(cosines)),
+        "map_size": list(vqff.labels.shape[1:]),
+        "scales": vqff.num_scales,
+        "frames_scored": score.frames_scored,
+        "mean_iou_vqff": score.mean_iou,
+        "mean_iou_without_vqff": float(np.mean(ious_dense)) if ious_dense else 0.0,
+        "without_vqff": "rendered field" if source is not None else "uncompressed maps",
+        **({"mean_iou_vqff_vs_field": float(np.mean(agreement)) if agreement else 0.0} if source is not None else {}),
         "bytes_per_frame": float(vqff.memory_report()["bytes_per_frame"]),
-        "quantize_s": quantize_s,
-        "query_ms": 1e3 * (result.timings["score_codebook"] + result.timings["gather_tables"]),
+        "query_ms": 1e3 * query_s,
+        **({"render_query_ms": 1e3 * timings["render_query_s"]} if "render_query_s" in timings else {}),
+        **({"mean_cosine_decoded": float(np.mean(cosines))} if cosines else {}),
+        "timings_s": timings,
         "vqff": str(vqff_path),
         "query_dir": str(query_dir),
     }

@@ -1,0 +1,95 @@
+"""The main pipeline end to end on CPU: train vqff-langsplat / vqff-lerf on the synthetic scene, export, query.
+
+Each run is the ``ns-vqff demo`` code path (``vqff_ns.synthetic.demo.run_demo``): nerfstudio's Trainer on the
+scene's precomputed ground-truth features (tiny-CLIP text embeddings of the instance names), an ``eval_setup``-loaded
+export of every training view, then a text prompt through the exported file, scored against the ground-truth
+instance masks and against the same query made by rendering every view from the field.
+
+vqff-langsplat starts from the scene's seed points and converges in a few hundred CPU iterations, so its masks are held to a
+ground-truth IoU floor. vqff-lerf's nerfacto does not converge in the few hundred CPU iterations CI can afford
+(RGB PSNR ~19 dB at 400 iterations; it needs GPU-scale training), so its test checks that the VQ-FF answers as
+its field does, not that the field is good.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import tyro
+
+from vqff_ns.scripts.vqff import Commands, run
+from vqff_ns.vqff import VQFeatureField
+
+PROMPT = "cat"
+ITERATIONS = {"langsplat": 300, "lerf": 150}
+LANGSPLAT_IOU_FLOOR = 0.6  # measured 0.80 at 300 iterations (docs/benchmarks.md, "Demo")
+
+
+def cli(*args) -> int:
+    return run(tyro.cli(Commands, args=[str(a) for a in args]))
+
+
+@pytest.fixture(scope="module", params=["langsplat", "lerf"])
+def demo_run(request, tmp_path_factory):
+    from vqff_ns.synthetic.demo import run_demo
+
+    out = tmp_path_factory.mktemp(f"demo_{request.param}")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # see tests/test_langsplat_model.py: one thread is faster on a shared 2-core machine
+    try:
+        report = run_demo(
+            out,
+            prompt=PROMPT,
+            field=request.param,
+            iterations=ITERATIONS[request.param],
+            num_frames=24,
+            image_size=(72, 96),
+            downscale=2.0,
+            export_scales=6,
+            n_superpixels=512,
+            progress=False,
+        )
+    finally:
+        torch.set_num_threads(threads)
+    return request.param, out, report
+
+
+def test_exported_file_records_what_query_needs(demo_run):
+    field, out, report = demo_run
+    vqff = VQFeatureField.load(out / "scene.vqff")
+    clip = vqff.feature_set("clip")
+    assert clip.encoder["model_name"] == "vqff-tiny-clip"  # --prompt needs nothing else
+    assert clip.num_scales == (6 if field == "lerf" else 3)
+    assert vqff.num_frames == report["frames"] and 20 <= vqff.num_frames < 24  # the training split
+    assert vqff.labels.shape[1:] == (36, 48)  # 72x96 images exported at --downscale 2
+    poses = vqff.camera_to_worlds
+    assert poses is not None and poses.shape == (vqff.num_frames, 4, 4)
+    assert np.allclose(poses[:, 3], [0, 0, 0, 1])
+    assert vqff.metadata["source_image_size"] == [72, 96]
+    assert vqff.metadata["method"] == {"lerf": "VQFFLerfModel", "langsplat": "VQFFLangSplatModel"}[field]
+
+
+def test_query_of_the_export(demo_run):
+    field, out, report = demo_run
+    assert report["frames_scored"] >= 5
+    # The VQ-FF keeps what the field renders: decoded maps vs the field's own maps of the same views.
+    assert report["mean_cosine_decoded"] > 0.85, report
+    if field == "langsplat":
+        assert report["mean_iou_vqff"] > LANGSPLAT_IOU_FLOOR, report
+        # Its masks are the field's masks (rendering every view at every scale), within a few boundary pixels.
+        assert report["mean_iou_vqff_vs_field"] > 0.7, report
+        assert report["mean_iou_vqff"] > report["mean_iou_without_vqff"] - 0.1, report
+    # ... and come without rendering: all frames at once, far faster than rendering every view.
+    assert report["render_query_ms"] > 10 * report["query_ms"], report
+    summary = json.loads((out / "query" / "summary.json").read_text())
+    assert len(summary["frames"]) == report["frames"]
+
+
+def test_cli_query_by_prompt_on_the_export(demo_run, tmp_path):
+    _, out, report = demo_run
+    args = ("query", "--vqff", out / "scene.vqff", "--prompt", PROMPT, "--output-dir", tmp_path / "q")
+    assert cli(*args, "--threshold", report["threshold"]) == 0
+    assert len(list((tmp_path / "q").glob("frame_*.png"))) == report["frames"]

@@ -1,0 +1,278 @@
+"""The whole pipeline on the synthetic scene, small enough for a CPU: train a field, export, query, score.
+
+Used by ``ns-vqff demo`` and by the end-to-end tests. The scene's ground-truth features are text embeddings of
+its instance names (``"cat"``, ``"floor"``, ...) made by a real open_clip text tower (the tiny random-init
+``vqff-tiny-clip`` offline, any open_clip model with weights otherwise), so a prompt typed by the user finds its
+object through the trained field, the exported VQ-FF and the same encoder. The field learns these features through
+the *precomputed* teacher (``DATA/features/*.npy`` plus the encoder spec in ``DATA/encoder_spec.json``), exactly as
+a user's own 2D features would be learned.
+
+Sizes here (``TINY_LERF_MODEL``, ``tiny_langsplat_settings``) are chosen for 2 CPU cores: a few hundred
+iterations in one to three minutes. They are not quality settings; the method presets are.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+# nerfacto + language field small enough for CPU training (about 0.1-0.3 s per 512-ray iteration on 2 cores).
+TINY_LERF_MODEL: dict[str, Any] = dict(
+    log2_hashmap_size=14,
+    num_levels=8,
+    max_res=256,
+    num_proposal_samples_per_ray=(64, 32),
+    num_nerf_samples_per_ray=24,
+    proposal_net_args_list=[
+        {"hidden_dim": 16, "log2_hashmap_size": 12, "num_levels": 4, "max_res": 64, "use_linear": False},
+        {"hidden_dim": 16, "log2_hashmap_size": 12, "num_levels": 4, "max_res": 128, "use_linear": False},
+    ],
+    language_grid_levels=(6,),
+    language_grid_resolutions=((16, 128),),
+    language_grid_log2_hashmap_sizes=(14,),
+    language_features_per_level=4,
+    clip_hidden_dim=64,
+    clip_num_hidden_layers=2,
+    dino_hidden_dim=32,
+    num_language_samples=12,
+    eval_num_rays_per_chunk=2048,
+)
+"""vqff-lerf model settings for CPU demos and tests (LERF's are in ``vqff_ns.configs.methods``)."""
+
+ENCODER_SPEC_FILE = "encoder_spec.json"
+"""Where :func:`write_text_scene` records the spec of the encoder that made the scene's features."""
+
+
+@dataclass
+class TextSceneConfig:
+    """A synthetic scene whose features are an open_clip model's embeddings of its instance names."""
+
+    num_frames: int = 24
+    """Views on the orbit (nerfstudio's dataparser holds out 10% for eval)."""
+    image_size: tuple[int, int] = (96, 128)
+    """Image height and width."""
+    num_scales: int = 4
+    """Stored feature scales (0 to 1.5 world units)."""
+    clip_model: str = "vqff-tiny-clip"
+    """open_clip model of the text tower (vqff-tiny-clip: tiny random-init architecture, offline)."""
+    clip_pretrained: str | None = None
+    """open_clip pretrained tag or local checkpoint file; None: random weights."""
+    fov_degrees: float = 50.0
+    """Horizontal field of view: narrower than the scene default (60) so objects cover more of each small image."""
+    arc_degrees: float = 90.0
+    """Arc of the camera orbit: a dense arc (as a hand-held capture) lets a field converge in a few hundred CPU
+    iterations, which 12 views around the full circle do not."""
+    seed: int = 0
+    """Scene layout and noise seed."""
+    seed_points_stride: int | None = 6
+    """Write a seed point cloud from every stride-th pixel's ground-truth depth (as COLMAP points for splatfacto);
+    None: no point cloud."""
+
+
+def write_text_scene(config: TextSceneConfig, output_dir: Path, device: str = "cpu") -> Path:
+    """Writes the scene (nerfstudio dataset + ground truth + features + encoder spec) and returns its folder."""
+    import torch
+
+    from vqff_ns.encoders import OpenCLIPEncoderConfig
+    from vqff_ns.synthetic import SyntheticScene, SyntheticSceneConfig
+    from vqff_ns.vqff import write_atomic
+
+    encoder = OpenCLIPEncoderConfig(model_name=config.clip_model, pretrained=config.clip_pretrained).setup(
+        device=device
+    )
+    scene_config = SyntheticSceneConfig(
+        num_frames=config.num_frames,
+        image_height=config.image_size[0],
+        image_width=config.image_size[1],
+        num_scales=config.num_scales,
+        feature_dim=encoder.dim,
+        fov_degrees=config.fov_degrees,
+        arc_degrees=config.arc_degrees,
+        seed=config.seed,
+    )
+    names = SyntheticScene(scene_config).instance_names
+    with torch.no_grad():
+        text = encoder.encode_text(names).float().cpu().numpy()
+    scene = SyntheticScene(scene_config, embeddings=dict(zip(names, text, strict=True)))
+    scene_dir = scene.write(Path(output_dir), write_features=True)
+    write_atomic(scene_dir / ENCODER_SPEC_FILE, json.dumps(encoder.spec(), indent=2).encode())
+    if config.seed_points_stride:
+        write_seed_points(scene, scene_dir, config.seed_points_stride)
+    return scene_dir
+
+
+def write_seed_points(scene, data: Path, stride: int) -> Path:
+    """Back-projects every ``stride``-th pixel of every frame (ground-truth depth, image colour) into
+    ``data/sparse_pc.ply`` and names it in ``transforms.json`` (``ply_file_path``), as nerfstudio's COLMAP import does."""
+    import json
+
+    from vqff_ns.data.precomputed import load_image
+    from vqff_ns.synthetic import load_ground_truth
+    from vqff_ns.vqff import write_atomic
+
+    truth = load_ground_truth(data)
+    k = scene.intrinsics()
+    rows, cols = np.mgrid[0 : k["h"] : stride, 0 : k["w"] : stride]
+    directions = np.stack(
+        [(cols + 0.5 - k["cx"]) / k["fl_x"], -(rows + 0.5 - k["cy"]) / k["fl_y"], -np.ones(rows.shape)], -1
+    ).reshape(-1, 3)
+    points, colours = [], []
+    for i in range(scene.num_frames):
+        c2w = scene.camera_to_world(i)
+        depth = truth.depth(i)[rows, cols].reshape(-1, 1)
+        points.append(c2w[:3, 3] + depth * (directions @ c2w[:3, :3].T))
+        colours.append(load_image(data / "images" / f"{truth.frame_names[i]}.png")[rows, cols].reshape(-1, 3))
+    xyz, rgb = np.concatenate(points), np.concatenate(colours)
+    header = (
+        f"ply\nformat ascii 1.0\nelement vertex {len(xyz)}\nproperty float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    )
+    body = "".join(f"{x:.5f} {y:.5f} {z:.5f} {r} {g} {b}\n" for (x, y, z), (r, g, b) in zip(xyz, rgb, strict=True))
+    path = data / "sparse_pc.ply"
+    write_atomic(path, (header + body).encode())
+    transforms = json.loads((data / "transforms.json").read_text())
+    transforms["ply_file_path"] = path.name
+    write_atomic(data / "transforms.json", json.dumps(transforms, indent=2).encode())
+    return path
+
+
+def lerf_trainer_config(
+    scene_dir: Path,
+    output_dir: Path,
+    iterations: int,
+    rays: int = 512,
+    device: Literal["cpu", "cuda"] = "cpu",
+    model_overrides: dict[str, Any] | None = None,
+):
+    """A vqff-lerf ``TrainerConfig`` learning the scene's precomputed features (no DINO), tiny model settings."""
+    from vqff_ns.configs.methods import make_vqff_lerf_method
+
+    config = make_vqff_lerf_method("default").config
+    config.output_dir = Path(output_dir)
+    config.experiment_name = "synthetic"
+    config.machine.device_type = device
+    config.mixed_precision = device == "cuda"
+    config.vis = "tensorboard"
+    config.logging.local_writer.enable = False
+    config.max_num_iterations = iterations
+    config.steps_per_eval_batch = config.steps_per_eval_image = config.steps_per_eval_all_images = 10**9
+    config.steps_per_save = 10**9  # saved once, at the end
+    config.save_only_latest_checkpoint = True
+    dm = config.pipeline.datamanager
+    dm.data = Path(scene_dir)
+    dm.train_num_rays_per_batch = rays
+    dm.teacher = "precomputed"
+    dm.features_encoder_spec = Path(scene_dir) / ENCODER_SPEC_FILE
+    dm.use_dino = False
+    dm.cache_dir = Path(output_dir) / "cache"
+    dm.teacher_progress = False
+    for key, value in {**TINY_LERF_MODEL, **(model_overrides or {})}.items():
+        setattr(config.pipeline.model, key, value)
+    config.pipeline.model.camera_optimizer.mode = "off"  # exact synthetic poses
+    for group in ("fields", "language"):
+        scheduler = config.optimizers[group]["scheduler"]
+        if scheduler is not None:
+            scheduler.max_steps = max(iterations, 1)
+    return config
+
+
+def langsplat_trainer_config(
+    scene_dir: Path, output_dir: Path, iterations: int, device: Literal["cpu", "cuda"] = "cpu", num_random: int = 1500
+):
+    """A vqff-langsplat ``TrainerConfig`` learning the scene's precomputed features, small CPU settings."""
+    from vqff_ns.configs.langsplat import vqff_langsplat
+    from vqff_ns.data.langsplat_datamanager import PrecomputedTeacherConfig
+
+    config = copy.deepcopy(vqff_langsplat.config)
+    config.data = Path(scene_dir)
+    config.output_dir = Path(output_dir)
+    config.experiment_name = "synthetic"
+    config.pipeline.datamanager.data = Path(scene_dir)
+    config.pipeline.datamanager.teacher = PrecomputedTeacherConfig(encoder_spec=Path(scene_dir) / ENCODER_SPEC_FILE)
+    config.max_num_iterations = iterations
+    config.steps_per_save = 10**9
+    config.steps_per_eval_batch = config.steps_per_eval_image = config.steps_per_eval_all_images = 10**9
+    config.save_only_latest_checkpoint = True
+    config.machine.device_type = device
+    config.vis = "tensorboard"
+    config.logging.local_writer.enable = False
+    config.viewer.quit_on_train_completion = True
+    model = config.pipeline.model
+    # Seed points from the scene's point cloud (write_text_scene), as COLMAP points; random points without one.
+    model.random_init = "ply_file_path" not in json.loads((Path(scene_dir) / "transforms.json").read_text())
+    model.num_random, model.random_scale = num_random, 3.0
+    model.num_downscales, model.sh_degree = 0, 1
+    model.warmup_length = 10**9  # no densification in a few hundred CPU iterations
+    for group in ("means", "language_decoder"):
+        scheduler = config.optimizers[group]["scheduler"]
+        if scheduler is not None:
+            scheduler.max_steps = max(iterations, 1)
+    return config
+
+
+def train(config, num_threads: int | None = None) -> Path:
+    """Trains with nerfstudio's ``Trainer`` (as ``ns-train``) and returns the run's ``config.yml``."""
+    import torch
+
+    config.set_timestamp()
+    config.save_config()
+    torch.manual_seed(0)
+    previous = torch.get_num_threads()
+    if num_threads:
+        torch.set_num_threads(num_threads)
+    try:
+        trainer = config.setup(local_rank=0, world_size=1)
+        trainer.setup()
+        trainer.train()
+    finally:
+        torch.set_num_threads(previous)
+    return config.get_base_dir() / "config.yml"
+
+
+def downsample_mask(mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Binary mask at ``size`` (H, W): majority over blocks when the factor is an integer, else nearest."""
+    h, w = mask.shape
+    if (h, w) == tuple(size):
+        return mask
+    fh, fw = h // size[0], w // size[1]
+    if fh * size[0] == h and fw * size[1] == w:
+        return mask.reshape(size[0], fh, size[1], fw).mean(axis=(1, 3)) > 0.5
+    rows = (np.arange(size[0]) + 0.5) * h / size[0]
+    cols = (np.arange(size[1]) + 0.5) * w / size[1]
+    return mask[rows.astype(int)[:, None], cols.astype(int)[None, :]]
+
+
+@dataclass
+class MaskScore:
+    """IoU of a query's masks against the synthetic ground truth."""
+
+    prompt: str
+    mean_iou: float
+    """Mean IoU over the frames where the object is visible or the query claims it."""
+    frames_scored: int
+    per_frame: dict[str, float] = field(default_factory=dict)
+
+
+def score_masks(result, scene_dir: Path, prompt: str, threshold: float | None = None) -> MaskScore:
+    """Scores a :class:`~vqff_ns.query.masks.QueryResult` against the scene's instance masks, frame by name."""
+    from vqff_ns.eval.metrics import mask_iou
+    from vqff_ns.synthetic import load_ground_truth
+
+    truth = load_ground_truth(scene_dir)
+    index = {name: i for i, name in enumerate(truth.frame_names)}
+    missing = [n for n in result.frame_names if n not in index]
+    if missing:
+        raise ValueError(f"frames {missing[:3]} of the query are not frames of the scene in {scene_dir}")
+    per_frame = {}
+    for i, name in enumerate(result.frame_names):
+        predicted = result.mask(i, threshold)
+        gt = downsample_mask(truth.object_mask(prompt, index[name]), predicted.shape)
+        if gt.any() or predicted.any():
+            per_frame[name] = mask_iou(predicted, gt)
+    mean = float(np.mean(list(per_frame.values()))) if per_frame else 0.0
+    return MaskScore(prompt=prompt, mean_iou=mean, frames_scored=len(per_frame), per_frame=per_frame)
