@@ -32,28 +32,10 @@ import torch
 import torch.nn.functional as F
 
 from vqff_ns.synthetic import SyntheticScene, SyntheticSceneConfig
+from vqff_ns.synthetic.pipeline import TINY_LERF_MODEL
 
 # Small nerfacto + language field for a CPU check of the script (a few minutes on 2 cores).
-TINY_MODEL = dict(
-    log2_hashmap_size=14,
-    num_levels=8,
-    max_res=256,
-    num_proposal_samples_per_ray=(64, 32),
-    num_nerf_samples_per_ray=24,
-    proposal_net_args_list=[
-        {"hidden_dim": 16, "log2_hashmap_size": 12, "num_levels": 4, "max_res": 64, "use_linear": False},
-        {"hidden_dim": 16, "log2_hashmap_size": 12, "num_levels": 4, "max_res": 128, "use_linear": False},
-    ],
-    language_grid_levels=(6,),
-    language_grid_resolutions=((16, 128),),
-    language_grid_log2_hashmap_sizes=(14,),
-    language_features_per_level=4,
-    clip_hidden_dim=64,
-    clip_num_hidden_layers=2,
-    dino_hidden_dim=32,
-    num_language_samples=12,
-    eval_num_rays_per_chunk=4096,
-)
+TINY_MODEL = {**TINY_LERF_MODEL, "eval_num_rays_per_chunk": 4096}
 
 PRESETS = {
     # CPU check of the script: the CI-sized scene, tiny model.

@@ -21,32 +21,14 @@ from vqff_ns.configs.methods import VARIANTS, make_vqff_lerf_method
 from vqff_ns.data.datamanager import TEACHER_METADATA_KEY
 from vqff_ns.encoders import DINOEncoderConfig, OpenCLIPEncoderConfig
 from vqff_ns.models.lerf import VQFFLerfModel, VQFFLerfModelConfig, load_trained_model
+from vqff_ns.synthetic.pipeline import TINY_LERF_MODEL
 
 METHOD_ENV = {
     "NERFSTUDIO_METHOD_CONFIGS": "vqff-lerf=vqff_ns.configs.methods:vqff_lerf",
 }
 
 # Small nerfacto + language field: about 0.1-0.3 s per 256-ray iteration on a free 2-core CPU.
-TINY_MODEL = dict(
-    log2_hashmap_size=14,
-    num_levels=8,
-    max_res=256,
-    num_proposal_samples_per_ray=(64, 32),
-    num_nerf_samples_per_ray=24,
-    proposal_net_args_list=[
-        {"hidden_dim": 16, "log2_hashmap_size": 12, "num_levels": 4, "max_res": 64, "use_linear": False},
-        {"hidden_dim": 16, "log2_hashmap_size": 12, "num_levels": 4, "max_res": 128, "use_linear": False},
-    ],
-    language_grid_levels=(6,),
-    language_grid_resolutions=((16, 128),),
-    language_grid_log2_hashmap_sizes=(14,),
-    language_features_per_level=4,
-    clip_hidden_dim=64,
-    clip_num_hidden_layers=2,
-    dino_hidden_dim=32,
-    num_language_samples=12,
-    eval_num_rays_per_chunk=1024,
-)
+TINY_MODEL = {**TINY_LERF_MODEL, "eval_num_rays_per_chunk": 1024}
 
 TINY_CLI = [
     "--pipeline.model.log2-hashmap-size", "14", "--pipeline.model.num-levels", "8", "--pipeline.model.max-res", "256",
