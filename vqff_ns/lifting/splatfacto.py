@@ -6,7 +6,7 @@ On CUDA (rasterizer ``auto`` or ``gsplat``) :meth:`EditSplatfactoModel.get_outpu
 resolution schedule, SH degree schedule, densification hooks) re-stated around it, since splatfacto's
 ``get_outputs`` moves its intrinsics to CUDA. The model adds no parameters: a plain ``splatfacto`` checkpoint loads
 into it, which is what editing on top of an existing run needs. LPIPS is built on first use (no download at
-construction; see :class:`vqff_ns.models.langsplat.LazyLPIPS`).
+construction; see :class:`vqff_ns.models.lpips.LazyLPIPS`).
 """
 
 from __future__ import annotations
@@ -39,14 +39,14 @@ class EditSplatfactoModel(SplatfactoModel):
     config: EditSplatfactoModelConfig
 
     def populate_modules(self) -> None:
-        from vqff_ns.models.langsplat import _lazy_lpips
+        from vqff_ns.models.lpips import lazy_lpips
 
         # splatfacto puts seed colours on the GPU with .cuda(); give it none and set them here, on the CPU.
         seed_points, seed_colors = self.seed_points, None
         if seed_points is not None and not self.config.random_init and seed_points[1].shape[0] > 0:
             seed_colors = seed_points[1]
             self.seed_points = (seed_points[0], seed_points[1][:0])
-        with _lazy_lpips():
+        with lazy_lpips():
             super().populate_modules()
         self.seed_points = seed_points
         if seed_colors is not None:

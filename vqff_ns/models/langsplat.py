@@ -28,7 +28,6 @@ Export reads the field through :meth:`render_feature_scales` (levels 0, 1, 2) an
 
 from __future__ import annotations
 
-import contextlib
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -45,6 +44,7 @@ from torch.nn import Parameter
 
 from vqff_ns.data.langsplat_datamanager import LANGUAGE_METADATA_KEY
 from vqff_ns.data.regions import SEMANTIC_LEVELS
+from vqff_ns.models.lpips import lazy_lpips
 
 EXTRA_STATE_VERSION = 1
 """Version of the teacher description stored in checkpoints (``get_extra_state``)."""
@@ -123,7 +123,7 @@ class VQFFLangSplatModel(SplatfactoModel):
         if seed_points is not None and not cfg.random_init and seed_points[1].shape[0] > 0:
             seed_colors = seed_points[1]
             self.seed_points = (seed_points[0], seed_points[1][:0])
-        with _lazy_lpips():
+        with lazy_lpips():
             super().populate_modules()
         self.seed_points = seed_points
         if seed_colors is not None:
@@ -514,52 +514,3 @@ def _resolve_dim(configured: int | None, teacher: dict | None) -> int:
         "VQFFLangSplatModel needs its teacher features' dimension: train it with VQFFLangSplatDataManager, which "
         f"records it in the dataset metadata ('{LANGUAGE_METADATA_KEY}'), or set --pipeline.model.language-dim"
     )
-
-
-# ----------------------------------------------------------------------------------------------------------------------
-# LPIPS without a download at construction
-# ----------------------------------------------------------------------------------------------------------------------
-
-
-class LazyLPIPS:
-    """torchmetrics' LPIPS, built on first use instead of at model construction.
-
-    splatfacto builds LPIPS in ``populate_modules``, which downloads AlexNet weights (fails offline). Here the metric
-    is built when an evaluation first asks for it; if that fails, LPIPS is NaN with one warning and training and the
-    other metrics go on. Not an ``nn.Module``: it adds nothing to checkpoints.
-    """
-
-    def __init__(self, **kwargs) -> None:
-        self._kwargs = kwargs
-        self._metric = None
-        self._error: str | None = None
-
-    def __call__(self, preds: Tensor, target: Tensor) -> Tensor:
-        if self._metric is None and self._error is None:
-            from torchmetrics.image.lpip import LearnedPerceptualImagePatchSimilarity
-
-            try:
-                self._metric = LearnedPerceptualImagePatchSimilarity(**self._kwargs)
-            except Exception as err:  # download failures surface as anything from URLError to RuntimeError
-                self._error = f"{type(err).__name__}: {err}"
-                CONSOLE.print(
-                    f"[bold yellow]LPIPS is unavailable ({self._error}); it is reported as NaN. Put AlexNet's "
-                    "weights (alexnet-owt-7be5be79.pth) under $TORCH_HOME/hub/checkpoints to enable it."
-                )
-        if self._metric is None:
-            return torch.tensor(float("nan"))
-        self._metric = self._metric.to(preds.device)
-        return self._metric(preds, target)
-
-
-@contextlib.contextmanager
-def _lazy_lpips():
-    """Makes splatfacto's ``populate_modules`` build a :class:`LazyLPIPS` instead of torchmetrics' LPIPS."""
-    import torchmetrics.image.lpip as lpip_module
-
-    original = lpip_module.LearnedPerceptualImagePatchSimilarity
-    lpip_module.LearnedPerceptualImagePatchSimilarity = LazyLPIPS
-    try:
-        yield
-    finally:
-        lpip_module.LearnedPerceptualImagePatchSimilarity = original

@@ -16,7 +16,6 @@ features once per ray and runs only the scale-conditioned CLIP head per scale, a
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 from collections.abc import Sequence
@@ -37,6 +36,7 @@ from torch.nn import Parameter
 
 from vqff_ns.data.datamanager import TEACHER_METADATA_KEY
 from vqff_ns.fields.lerf_field import VQFFLanguageField, resolve_implementation
+from vqff_ns.models.lpips import lazy_lpips
 from vqff_ns.viewer.relevancy import PromptRelevancy, relevancy_images
 
 EXTRA_STATE_VERSION = 1
@@ -122,7 +122,7 @@ class VQFFLerfModel(NerfactoModel):
 
         implementation = resolve_implementation(self.config.implementation, self.kwargs.get("device"))
         self.config = dataclasses.replace(self.config, implementation=implementation)
-        with _lazy_lpips():
+        with lazy_lpips():
             super().populate_modules()
 
         self.language_field = VQFFLanguageField(
@@ -444,55 +444,6 @@ def _resolve_dim(name: str, configured: int | None, teacher: dict | None, requir
             f"it in the dataset metadata ('{TEACHER_METADATA_KEY}'), or set --pipeline.model.{name.replace('_', '-')}"
         )
     return 0
-
-
-# ----------------------------------------------------------------------------------------------------------------------
-# LPIPS without a download at construction
-# ----------------------------------------------------------------------------------------------------------------------
-
-
-class LazyLPIPS:
-    """torchmetrics' LPIPS, built on first use instead of at model construction.
-
-    nerfacto builds LPIPS in ``populate_modules``, which downloads AlexNet weights (fails offline). Here the metric
-    is built when an evaluation first asks for it; if that fails, LPIPS is NaN with one warning and training and
-    the other metrics go on. Not an ``nn.Module``: it adds nothing to checkpoints.
-    """
-
-    def __init__(self, **kwargs) -> None:
-        self._kwargs = kwargs
-        self._metric = None
-        self._error: str | None = None
-
-    def __call__(self, preds: Tensor, target: Tensor) -> Tensor:
-        if self._metric is None and self._error is None:
-            from torchmetrics.image.lpip import LearnedPerceptualImagePatchSimilarity
-
-            try:
-                self._metric = LearnedPerceptualImagePatchSimilarity(**self._kwargs)
-            except Exception as err:  # download failures surface as anything from URLError to RuntimeError
-                self._error = f"{type(err).__name__}: {err}"
-                CONSOLE.print(
-                    f"[bold yellow]LPIPS is unavailable ({self._error}); it is reported as NaN. Put AlexNet's "
-                    "weights (alexnet-owt-7be5be79.pth) under $TORCH_HOME/hub/checkpoints to enable it."
-                )
-        if self._metric is None:
-            return torch.tensor(float("nan"))
-        self._metric = self._metric.to(preds.device)
-        return self._metric(preds, target)
-
-
-@contextlib.contextmanager
-def _lazy_lpips():
-    """Makes nerfacto's ``populate_modules`` build a :class:`LazyLPIPS` instead of torchmetrics' LPIPS."""
-    import torchmetrics.image.lpip as lpip_module
-
-    original = lpip_module.LearnedPerceptualImagePatchSimilarity
-    lpip_module.LearnedPerceptualImagePatchSimilarity = LazyLPIPS
-    try:
-        yield
-    finally:
-        lpip_module.LearnedPerceptualImagePatchSimilarity = original
 
 
 # ----------------------------------------------------------------------------------------------------------------------
