@@ -314,23 +314,6 @@ def export_pipeline(
     return vqff, stats
 
 
-def _checkpoint_safe_globals() -> list:
-    """numpy scalar types that nerfstudio checkpoints hold (step counters, scheduler state).
-
-    torch >= 2.6 loads with ``weights_only=True`` by default, which nerfstudio 1.1.5's ``eval_load_checkpoint`` does
-    not override; allowlisting these keeps the safe unpickler instead of turning it off.
-    """
-    import importlib
-
-    try:  # numpy >= 2 (the GPU machine)
-        multiarray = importlib.import_module("numpy._core.multiarray")
-    except ImportError:  # numpy 1.x
-        multiarray = importlib.import_module("numpy.core.multiarray")
-    types = [multiarray.scalar, np.dtype]
-    types += [type(np.dtype(t)) for t in (np.float64, np.float32, np.int64, np.int32, np.bool_)]
-    return types
-
-
 def load_pipeline(load_config: Path, eval_num_rays_per_chunk: int | None = None):
     """``eval_setup`` in inference mode; returns (pipeline, checkpoint path, step)."""
     from nerfstudio.utils.eval_utils import eval_setup
@@ -340,7 +323,9 @@ def load_pipeline(load_config: Path, eval_num_rays_per_chunk: int | None = None)
         raise FileNotFoundError(
             f"run config not found: {load_config} (pass outputs/<scene>/<method>/<time>/config.yml)"
         )
-    with torch.serialization.safe_globals(_checkpoint_safe_globals()):
+    from vqff_ns.models.checkpoints import checkpoint_safe_globals
+
+    with torch.serialization.safe_globals(checkpoint_safe_globals()):
         _, pipeline, checkpoint, step = eval_setup(
             load_config, eval_num_rays_per_chunk=eval_num_rays_per_chunk, test_mode="inference"
         )

@@ -77,9 +77,9 @@ class VQFFEditPipeline(VanillaPipeline):
         Raises:
             ValueError: a file that is not a nerfstudio checkpoint, or one of another model.
         """
-        from vqff_ns.export.exporter import _checkpoint_safe_globals
+        from vqff_ns.models.checkpoints import checkpoint_safe_globals
 
-        with torch.serialization.safe_globals(_checkpoint_safe_globals()):
+        with torch.serialization.safe_globals(checkpoint_safe_globals()):
             try:
                 loaded = torch.load(path, map_location="cpu", weights_only=True)
             except Exception as err:  # torch raises UnpicklingError, RuntimeError, EOFError for foreign files

@@ -519,24 +519,13 @@ def load_trained_pipeline(
         cfg.output_dir = output_dir
         return cfg
 
-    with torch.serialization.safe_globals(_checkpoint_safe_globals()):
+    from vqff_ns.models.checkpoints import checkpoint_safe_globals
+
+    with torch.serialization.safe_globals(checkpoint_safe_globals()):
         config, pipeline, _, _ = eval_setup(
             config_path, eval_num_rays_per_chunk, test_mode, update_config_callback=update
         )
     return config, pipeline
-
-
-def _checkpoint_safe_globals() -> list:
-    """numpy scalar types in nerfstudio checkpoints (scheduler state). torch >= 2.6 unpickles with weights_only=True,
-    which nerfstudio 1.1.5 does not override; allowlisting them keeps the safe unpickler on."""
-    import importlib
-
-    try:
-        multiarray = importlib.import_module("numpy._core.multiarray")  # numpy >= 2
-    except ImportError:
-        multiarray = importlib.import_module("numpy.core.multiarray")
-    kinds = (np.float64, np.float32, np.int64, np.int32, np.bool_)
-    return [multiarray.scalar, np.dtype, *(type(np.dtype(kind)) for kind in kinds)]
 
 
 def _output_dir_for(config, config_path: Path) -> Path:
