@@ -16,9 +16,11 @@ from typing import Literal
 
 import torch
 from nerfstudio.cameras.cameras import Cameras
-from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoModelConfig
+from nerfstudio.models.splatfacto import SplatfactoModel, SplatfactoModelConfig
 from torch import Tensor
-from torch.nn import Parameter
+
+from vqff_ns.models.lpips import lazy_lpips
+from vqff_ns.models.splats import seed_colours_off_cuda, splat_view
 
 
 @dataclass
@@ -39,21 +41,8 @@ class EditSplatfactoModel(SplatfactoModel):
     config: EditSplatfactoModelConfig
 
     def populate_modules(self) -> None:
-        from vqff_ns.models.lpips import lazy_lpips
-
-        # splatfacto puts seed colours on the GPU with .cuda(); give it none and set them here, on the CPU.
-        seed_points, seed_colors = self.seed_points, None
-        if seed_points is not None and not self.config.random_init and seed_points[1].shape[0] > 0:
-            seed_colors = seed_points[1]
-            self.seed_points = (seed_points[0], seed_points[1][:0])
-        with lazy_lpips():
+        with seed_colours_off_cuda(self), lazy_lpips():
             super().populate_modules()
-        self.seed_points = seed_points
-        if seed_colors is not None:
-            rgb = seed_colors.float() / 255
-            features_dc = RGB2SH(rgb) if self.config.sh_degree > 0 else torch.logit(rgb, eps=1e-10)
-            self.gauss_params["features_dc"] = Parameter(features_dc)
-            self.gauss_params["features_rest"] = Parameter(torch.zeros_like(self.gauss_params["features_rest"]))
 
     def _uses_gsplat(self) -> bool:
         from vqff_ns.render.rasterize import resolve_backend
@@ -66,35 +55,16 @@ class EditSplatfactoModel(SplatfactoModel):
             raise ValueError(f"get_outputs takes a nerfstudio Cameras, got {type(camera).__name__}")
         if self._uses_gsplat():
             return super().get_outputs(camera)
-        from vqff_ns.render.cameras import world_to_camera
         from vqff_ns.render.rasterize import rasterize
 
-        if self.training:
-            if camera.shape[0] != 1:
-                raise ValueError(f"training renders one camera at a time, got {camera.shape[0]}")
-            camera_to_worlds = self.camera_optimizer.apply_to_camera(camera)
-        else:
-            camera_to_worlds = camera.camera_to_worlds
-        crop_ids = None
-        if self.crop_box is not None and not self.training:
-            crop_ids = self.crop_box.within(self.means).squeeze()
-            if crop_ids.sum() == 0:
-                return self.get_empty_outputs(
-                    int(camera.width.item()), int(camera.height.item()), self.background_color
-                )
+        view = splat_view(self, camera)
+        if view is None:  # the crop box holds no Gaussian
+            return self.get_empty_outputs(int(camera.width.item()), int(camera.height.item()), self.background_color)
+        viewmats, Ks, W, H, crop_ids = view
 
         def crop(x: Tensor) -> Tensor:
             return x if crop_ids is None else x[crop_ids]
 
-        scale = self._get_downscale_factor()
-        camera.rescale_output_resolution(1 / scale)
-        viewmats = world_to_camera(camera_to_worlds.to(self.device))
-        Ks = camera.get_intrinsics_matrices().to(self.device)
-        W, H = int(camera.width.item()), int(camera.height.item())
-        self.last_size = (H, W)
-        camera.rescale_output_resolution(scale)
-        if self.config.rasterize_mode not in ("antialiased", "classic"):
-            raise ValueError(f"unknown rasterize_mode {self.config.rasterize_mode!r}; use 'classic' or 'antialiased'")
         render_mode = "RGB+ED" if self.config.output_depth_during_training or not self.training else "RGB"
         colors = torch.cat((crop(self.features_dc)[:, None, :], crop(self.features_rest)), dim=1)
         sh_degree = None

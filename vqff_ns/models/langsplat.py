@@ -37,7 +37,7 @@ import torch
 import torch.nn.functional as F
 from jaxtyping import Float
 from nerfstudio.cameras.cameras import Cameras
-from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoModelConfig
+from nerfstudio.models.splatfacto import SplatfactoModel, SplatfactoModelConfig
 from nerfstudio.utils.rich_utils import CONSOLE
 from torch import Tensor, nn
 from torch.nn import Parameter
@@ -45,6 +45,7 @@ from torch.nn import Parameter
 from vqff_ns.data.langsplat_datamanager import LANGUAGE_METADATA_KEY
 from vqff_ns.data.regions import SEMANTIC_LEVELS
 from vqff_ns.models.lpips import lazy_lpips
+from vqff_ns.models.splats import seed_colours_off_cuda, splat_view
 
 EXTRA_STATE_VERSION = 1
 """Version of the teacher description stored in checkpoints (``get_extra_state``)."""
@@ -117,20 +118,8 @@ class VQFFLangSplatModel(SplatfactoModel):
             raise ValueError(f"the teacher has {teacher['num_levels']} levels; vqff-langsplat needs {self.num_levels}")
         self.language_encoder_spec: dict[str, Any] | None = None if teacher is None else teacher.get("encoder_spec")
 
-        # splatfacto puts seed colours on the GPU with .cuda(); give it none and set them here on the CPU.
-        seed_points = self.seed_points
-        seed_colors = None
-        if seed_points is not None and not cfg.random_init and seed_points[1].shape[0] > 0:
-            seed_colors = seed_points[1]
-            self.seed_points = (seed_points[0], seed_points[1][:0])
-        with lazy_lpips():
+        with seed_colours_off_cuda(self), lazy_lpips():
             super().populate_modules()
-        self.seed_points = seed_points
-        if seed_colors is not None:
-            rgb = seed_colors.float() / 255
-            features_dc = RGB2SH(rgb) if cfg.sh_degree > 0 else torch.logit(rgb, eps=1e-10)
-            self.gauss_params["features_dc"] = Parameter(features_dc)
-            self.gauss_params["features_rest"] = Parameter(torch.zeros_like(self.gauss_params["features_rest"]))
 
         self.gauss_params["language_latents"] = Parameter(
             cfg.latent_init_std * torch.randn(self.num_points, self.num_levels, cfg.latent_dim)
@@ -214,34 +203,15 @@ class VQFFLangSplatModel(SplatfactoModel):
         splatfacto's camera handling around :func:`vqff_ns.render.rasterize`, device-agnostic.
         Returns (render [1, H, W, X], alpha [1, H, W, 1], H, W).
         """
-        from vqff_ns.render.cameras import world_to_camera
         from vqff_ns.render.rasterize import rasterize
 
-        if self.training:
-            if camera.shape[0] != 1:
-                raise ValueError(f"training renders one camera at a time, got {camera.shape[0]}")
-            camera_to_worlds = self.camera_optimizer.apply_to_camera(camera)
-        else:
-            camera_to_worlds = camera.camera_to_worlds
-
-        crop_ids = None
-        if self.crop_box is not None and not self.training:
-            crop_ids = self.crop_box.within(self.means).squeeze()
-            if crop_ids.sum() == 0:
-                return None
+        view = splat_view(self, camera)
+        if view is None:
+            return None
+        viewmats, Ks, W, H, crop_ids = view
 
         def crop(x: Tensor) -> Tensor:
             return x if crop_ids is None else x[crop_ids]
-
-        scale = self._get_downscale_factor()
-        camera.rescale_output_resolution(1 / scale)
-        viewmats = world_to_camera(camera_to_worlds.to(self.device))
-        Ks = camera.get_intrinsics_matrices().to(self.device)
-        W, H = int(camera.width.item()), int(camera.height.item())
-        self.last_size = (H, W)
-        camera.rescale_output_resolution(scale)
-        if self.config.rasterize_mode not in ("antialiased", "classic"):
-            raise ValueError(f"unknown rasterize_mode {self.config.rasterize_mode!r}; use 'classic' or 'antialiased'")
 
         latents = crop(self.language_latents).reshape(-1, self.num_levels * self.config.latent_dim)
         sh_degree = None
