@@ -84,6 +84,7 @@ def bench_run(load_config: Path, args) -> dict:
     config = ExportConfig(load_config=load_config, output=output, downscale=args.downscale, quantizer=quantizer)
     vqff, stats = export_pipeline(pipeline, config, progress=not args.quiet)
     frames = stats.frames
+    source = FieldFrameSource(pipeline, config)  # the export's views and feature sets, for the query comparison
     report: dict = {
         "load_config": str(load_config),
         "method": type(pipeline.model).__name__,
@@ -93,7 +94,7 @@ def bench_run(load_config: Path, args) -> dict:
         "resolution": list(vqff.labels.shape[1:]),
         "feature_sets": {
             name: {"scales": len(info.scales), "dim": int(vqff.feature_set(name).codebook.shape[-1])}
-            for name, info in FieldFrameSource(pipeline, config).sets.items()
+            for name, info in source.sets.items()
         },
         "batch_size": quantizer.batch_size,
         "export_s_per_frame": stats.total_s / frames,
@@ -104,7 +105,6 @@ def bench_run(load_config: Path, args) -> dict:
 
     # Query: the VQ-FF vs rendering the field, same prompt, same scales, all frames.
     device = torch.device(pipeline.model.device)
-    source = FieldFrameSource(pipeline, config)
     name = next(iter(source.sets))
     dim = int(vqff.feature_set(name).codebook.shape[-1])
     positive, negatives, origin = prompt_vectors(pipeline.datamanager.config.data, dim)
