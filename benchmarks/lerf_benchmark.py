@@ -110,14 +110,27 @@ def trainer_config(args, preset: dict, scene_dir: Path, output_dir: Path):
     return config
 
 
-class IterationTimer:
-    """Wraps ``trainer.train_iteration`` to time every iteration (synchronized on CUDA)."""
+class TimeBudgetReached(Exception):
+    """Raised by :class:`IterationTimer` before an iteration that would start past the time budget."""
 
-    def __init__(self, trainer, device: str) -> None:
+    def __init__(self, step: int) -> None:
+        super().__init__(f"time budget reached before step {step}")
+        self.step = step
+
+
+class IterationTimer:
+    """Wraps ``trainer.train_iteration`` to time every iteration (synchronized on CUDA).
+
+    With ``budget_s``, training stops (:class:`TimeBudgetReached`) once that many seconds of iterations have run.
+    """
+
+    def __init__(self, trainer, device: str, budget_s: float | None = None) -> None:
         self.durations: list[float] = []
         inner = trainer.train_iteration
 
         def timed(step: int):
+            if budget_s is not None and sum(self.durations) >= budget_s:
+                raise TimeBudgetReached(step)
             sync(device)
             t = time.perf_counter()
             out = inner(step)
@@ -190,6 +203,9 @@ def main() -> None:
     parser.add_argument("--preset", choices=sorted(PRESETS), default="tiny")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--iterations", type=int, default=None, help="training iterations (default: the preset's)")
+    parser.add_argument(
+        "--time-budget-s", type=float, default=None, help="stop training (and save) after this many seconds"
+    )
     parser.add_argument("--rays", type=int, default=None, help="rays per batch (default: the preset's)")
     parser.add_argument("--dino", action=argparse.BooleanOptionalAction, default=None, help="train the DINO head")
     parser.add_argument("--render-downscale", type=int, default=1, help="render timing at 1/N of the image size")
@@ -212,11 +228,17 @@ def main() -> None:
     trainer.setup()
     setup_s = time.perf_counter() - t
     config.save_config()  # config.yml next to the checkpoint: the run loads with eval_setup (ns-vqff export)
-    timer = IterationTimer(trainer, device)
+    timer = IterationTimer(trainer, device, args.time_budget_s)
     if device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
     t = time.perf_counter()
-    trainer.train()
+    stopped_by_budget = False
+    try:
+        trainer.train()
+    except TimeBudgetReached as stop:
+        stopped_by_budget = True
+        print(f"{stop}: saving the checkpoint", file=sys.stderr)
+        trainer.save_checkpoint(stop.step - 1)
     train_s = time.perf_counter() - t
     peak_train_mb = torch.cuda.max_memory_allocated() / 2**20 if device.startswith("cuda") else None
 
@@ -231,6 +253,7 @@ def main() -> None:
         "scene": preset["scene"],
         "training": {
             "iterations": len(timer.durations),
+            "stopped_by_time_budget": stopped_by_budget,
             "rays_per_batch": datamanager.config.train_num_rays_per_batch,
             "dino": datamanager.config.use_dino,
             "setup_s": setup_s,

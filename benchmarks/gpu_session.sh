@@ -1,0 +1,66 @@
+#!/usr/bin/env bash
+# All GPU figures of docs/benchmarks.md in stages that fit the device tool's 10-minute calls, run back to back on
+# one warm machine (after `source .devtools/setup.sh`):
+#
+#   bash benchmarks/gpu_session.sh lerf        # vqff-lerf: train (time-boxed), held-out cosine, 30-scale render,
+#                                              # then export benchmark; gsplat compiles meanwhile on other cores
+#   bash benchmarks/gpu_session.sh langsplat   # vqff-langsplat: train, export benchmark; then semantic lifting
+#   bash benchmarks/gpu_session.sh eval        # ns-vqff eval tables; then the gpu-marked tests
+#
+# Each step has its own timeout so that a stage ends (and its results come back) inside the call's limit. Results
+# go to $OUT as a few files (the tool returns at most 8): JSON reports, logs and one tar of the figures.
+set -uo pipefail
+export PYTHONUNBUFFERED=1
+OUT=${OUT:-bench_out}
+mkdir -p "$OUT"
+stage=${1:?usage: gpu_session.sh lerf|langsplat|eval}
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/machine.txt"
+lscpu | grep -m1 'Model name' | tee -a "$OUT/machine.txt"
+python3 -c "import torch; print('torch', torch.__version__)" | tee -a "$OUT/machine.txt"
+
+
+case $stage in
+lerf)
+    # Timed work on cores 0-3, the gsplat build on 4-15 (it is needed by the next stage).
+    taskset -c 4-15 python3 benchmarks/gsplat_warmup.py >"$OUT/gsplat_warmup.log" 2>&1 &
+    export OMP_NUM_THREADS=4
+    timeout 420 taskset -c 0-3 python3 benchmarks/lerf_benchmark.py --preset gpu --device cuda \
+        --iterations "${LERF_ITERS:-4000}" --time-budget-s "${LERF_BUDGET_S:-180}" \
+        --scene-dir /tmp/lerf_scene --work-dir /tmp/lerf_runs --output "$OUT/lerf_gpu.json" 2>"$OUT/lerf_train.log"
+    cfg=$(find /tmp/lerf_runs -name config.yml | sort | tail -1)
+    timeout 240 taskset -c 0-3 python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 \
+        --work-dir /tmp/export_lerf --output "$OUT/export_lerf_gpu.json" --quiet 2>"$OUT/export_lerf.log"
+    tail -5 "$OUT/export_lerf.log"
+    wait
+    tail -2 "$OUT/gsplat_warmup.log"
+    ;;
+langsplat)
+    timeout 300 python3 benchmarks/langsplat_benchmark.py --preset gpu --device cuda --quiet --latent-dims 8 \
+        --skip-parity --iterations "${LANGSPLAT_ITERS:-3000}" --workdir /tmp/langsplat \
+        --output "$OUT/langsplat_train.json" 2>"$OUT/langsplat_train.log" | tail -12
+    cfg=$(find /tmp/langsplat -name config.yml | sort | tail -1)
+    timeout 120 python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 \
+        --work-dir /tmp/export_langsplat --output "$OUT/export_langsplat_gpu.json" --quiet 2>"$OUT/export_langsplat.log"
+    tail -5 "$OUT/export_langsplat.log"
+    timeout 300 python3 benchmarks/lifting_benchmark.py --preset gpu --device cuda --quiet \
+        --output-dir /tmp/lifting 2>"$OUT/lifting.log" | tail -20
+    cp /tmp/lifting/lifting.json "$OUT/" 2>/dev/null
+    (cd /tmp/lifting && tar cf "$OUT/lifting_figures.tar" ./*.png)
+    ;;
+eval)
+    timeout 60 python3 -m pytest -q -p no:cacheprovider tests/test_eval.py -m "not slow" 2>&1 | tail -3
+    timeout 150 python3 -m vqff_ns.eval.cli --synthetic --device cuda --output-dir /tmp/eval_cpu_size \
+        --alpha-sweep 0.02 0.1 >"$OUT/eval_cpu_size.log" 2>&1
+    timeout 300 python3 -m vqff_ns.eval.cli --synthetic --device cuda --output-dir /tmp/eval_large \
+        --alpha-sweep 0.02 0.1 --scene.num-frames 300 --scene.num-scales 30 >"$OUT/eval_large.log" 2>&1
+    for d in eval_cpu_size eval_large; do
+        [ -d /tmp/$d ] && (cd /tmp/$d && tar cf "$OUT/$d.tar" --exclude='*.vqff' .)
+    done
+    timeout 100 python3 -m pytest -q -p no:cacheprovider tests -m gpu 2>&1 | tail -15
+    ;;
+*)
+    echo "unknown stage $stage" >&2
+    exit 2
+    ;;
+esac
+ls -la "$OUT"
