@@ -4,6 +4,7 @@
 #
 #   bash benchmarks/gpu_session.sh lerf        # vqff-lerf: train (time-boxed), held-out cosine, 30-scale render,
 #                                              # then export benchmark; gsplat compiles meanwhile on other cores
+#   bash benchmarks/gpu_session.sh lerf-export # the same export timing on a short run (24 frames)
 #   bash benchmarks/gpu_session.sh langsplat   # vqff-langsplat: train, export benchmark; then semantic lifting
 #   bash benchmarks/gpu_session.sh eval        # ns-vqff eval tables; then the gpu-marked tests
 #
@@ -33,6 +34,16 @@ lerf)
     tail -5 "$OUT/export_lerf.log"
     wait
     tail -2 "$OUT/gsplat_warmup.log"
+    ;;
+lerf-export)
+    # Short of device time: a time-boxed vqff-lerf run on 24 frames, amortized renders only, then the export.
+    timeout 200 python3 benchmarks/lerf_benchmark.py --preset gpu-export --device cuda --skip-naive \
+        --time-budget-s "${LERF_BUDGET_S:-25}" --scene-dir /tmp/lerf_scene --work-dir /tmp/lerf_runs \
+        --output "$OUT/lerf_gpu_export_run.json" 2>"$OUT/lerf_train.log"
+    cfg=$(find /tmp/lerf_runs/gpu-export -name config.yml | sort | tail -1)
+    timeout 200 python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 \
+        --work-dir /tmp/export_lerf --output "$OUT/export_lerf_gpu.json" 2>"$OUT/export_lerf.log"
+    tail -5 "$OUT/export_lerf.log"
     ;;
 langsplat)
     timeout 300 python3 benchmarks/langsplat_benchmark.py --preset gpu --device cuda --quiet --latent-dims 8 \

@@ -65,6 +65,24 @@ PRESETS = {
         dino=True,
         repeats=3,
     ),
+    # The export timing run when device time is short: the gpu preset's frames and model on 24 frames (export
+    # timings per frame do not depend on how long the field trained; its fidelity does, so report that from "gpu").
+    "gpu-export": dict(
+        scene=dict(
+            num_frames=24,
+            image_height=240,
+            image_width=320,
+            feature_downscale=4,
+            num_scales=8,
+            feature_dim=512,
+            noise_std=0.4 / 512**0.5,
+        ),
+        model=dict(eval_num_rays_per_chunk=1 << 15),
+        iterations=1000,
+        rays=4096,
+        dino=True,
+        repeats=2,
+    ),
 }
 
 
@@ -170,12 +188,27 @@ def held_out_fidelity(model, datamanager, scene_dir: Path, downscale: int) -> di
     }
 
 
-def time_rendering(model, camera, scales: list[float], device: str, repeats: int) -> dict:
-    """ms per frame, amortized vs naive, for ``scales``; plus their largest difference and peak memory."""
+def time_rendering(model, camera, scales: list[float], device: str, repeats: int, naive: bool = True) -> dict:
+    """ms per frame for ``scales``: amortized (the model's head precision, and float32 heads when that differs) vs
+    one render per scale; their largest differences and peak memory."""
     camera = camera.to(model.device)
-    results = {}
+    precision = model.config.feature_heads_autocast if device.startswith("cuda") else "off"
+
+    def float32_heads(camera, scales):
+        model.config.feature_heads_autocast = "off"
+        try:
+            return model.render_feature_scales(camera, scales)
+        finally:
+            model.config.feature_heads_autocast = precision
+
+    modes = [("amortized", model.render_feature_scales)]
+    if precision != "off":
+        modes.append(("amortized_float32", float32_heads))
+    if naive:
+        modes.append(("naive", model.render_feature_scales_naive))
+    results = {"head_precision": precision}
     outputs = {}
-    for name, render in (("amortized", model.render_feature_scales), ("naive", model.render_feature_scales_naive)):
+    for name, render in modes:
         render(camera, scales[:2])  # warm up
         if device.startswith("cuda"):
             torch.cuda.reset_peak_memory_stats()
@@ -190,8 +223,12 @@ def time_rendering(model, camera, scales: list[float], device: str, repeats: int
         results[f"{name}_ms_per_frame"] = 1e3 * min(times)
         if device.startswith("cuda"):
             results[f"{name}_peak_gpu_mb"] = torch.cuda.max_memory_allocated() / 2**20
-    results["speedup"] = results["naive_ms_per_frame"] / results["amortized_ms_per_frame"]
-    results["max_abs_diff"] = float((outputs["amortized"] - outputs["naive"]).abs().max())
+    for name in outputs:
+        if name != "amortized":
+            results[f"speedup_vs_{name}"] = results[f"{name}_ms_per_frame"] / results["amortized_ms_per_frame"]
+            results[f"max_abs_diff_vs_{name}"] = float((outputs["amortized"] - outputs[name]).abs().max())
+            cosine = torch.nn.functional.cosine_similarity(outputs["amortized"].float(), outputs[name].float(), dim=-1)
+            results[f"min_cosine_vs_{name}"] = float(cosine.min())
     results["num_scales"] = len(scales)
     results["resolution"] = [int(camera.height[0, 0]), int(camera.width[0, 0])]
     results["rays_per_chunk"] = model.config.eval_num_rays_per_chunk
@@ -209,6 +246,7 @@ def main() -> None:
     parser.add_argument("--rays", type=int, default=None, help="rays per batch (default: the preset's)")
     parser.add_argument("--dino", action=argparse.BooleanOptionalAction, default=None, help="train the DINO head")
     parser.add_argument("--render-downscale", type=int, default=1, help="render timing at 1/N of the image size")
+    parser.add_argument("--skip-naive", action="store_true", help="time only the amortized multi-scale render")
     parser.add_argument("--repeats", type=int, default=None, help="timed repeats of each render (best is kept)")
     parser.add_argument("--scene-dir", type=Path, default=Path("bench_out/lerf_scene"))
     parser.add_argument("--work-dir", type=Path, default=Path("bench_out/lerf_runs"))
@@ -270,7 +308,7 @@ def main() -> None:
     if args.render_downscale > 1:
         camera.rescale_output_resolution(1.0 / args.render_downscale)
     report["render_30_scales"] = time_rendering(
-        model, camera, model.default_feature_scales(), device, args.repeats or preset["repeats"]
+        model, camera, model.default_feature_scales(), device, args.repeats or preset["repeats"], not args.skip_naive
     )
 
     if args.output is not None:
@@ -287,11 +325,16 @@ def main() -> None:
     print(f"| held-out chance (shuffled GT) | {fi['chance_mean']:.3f} |")
     print(f"| cosine per scale | {', '.join(f'{c:.3f}' for c in fi['cosine_per_scale'])} |")
     res = "x".join(map(str, re["resolution"]))
-    print(f"| render {re['num_scales']} scales at {res}: amortized | {re['amortized_ms_per_frame']:.1f} ms/frame |")
     print(
-        f"| render {re['num_scales']} scales at {res}: one render per scale | {re['naive_ms_per_frame']:.1f} ms/frame |"
+        f"| render {re['num_scales']} scales at {res}: amortized, {re['head_precision']} heads | "
+        f"{re['amortized_ms_per_frame']:.1f} ms/frame |"
     )
-    print(f"| speedup | {re['speedup']:.1f}x (max abs diff {re['max_abs_diff']:.1e}) |")
+    for name, label in (("amortized_float32", "amortized, float32 heads"), ("naive", "one render per scale")):
+        if f"{name}_ms_per_frame" in re:
+            print(
+                f"| render {re['num_scales']} scales at {res}: {label} | {re[f'{name}_ms_per_frame']:.1f} ms/frame "
+                f"({re[f'speedup_vs_{name}']:.1f}x slower; min cosine {re[f'min_cosine_vs_{name}']:.4f}) |"
+            )
 
 
 if __name__ == "__main__":

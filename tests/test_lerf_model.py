@@ -297,6 +297,24 @@ def test_render_feature_scales_equals_naive_per_scale_rendering():
     torch.testing.assert_close(outputs["clip"], model.render_feature_scales(camera, [0.75])[0])
 
 
+@pytest.mark.gpu
+@pytest.mark.parametrize("precision", ["float16", "bfloat16"])
+def test_autocast_heads_match_float32_heads_on_cuda(precision):
+    model = tiny_model(teacher_clip_dim=16, teacher_dino_dim=8).to("cuda")
+    camera = make_camera().to("cuda")
+    scales = [0.0, 0.7, 1.5]
+    model.config.feature_heads_autocast = "off"
+    reference = model.render_feature_scales(camera, scales)
+    reference_dino = model.render_feature_scales(camera, scales, feature="dino")
+    model.config.feature_heads_autocast = precision
+    out = model.render_feature_scales(camera, scales)
+    assert out.dtype == torch.float32
+    torch.testing.assert_close(out.norm(dim=-1), torch.ones_like(out[..., 0]))
+    assert F.cosine_similarity(out, reference, dim=-1).min() > 0.999
+    dino = model.render_feature_scales(camera, scales, feature="dino")
+    torch.testing.assert_close(dino, reference_dino, atol=0.05, rtol=0.05)
+
+
 def test_render_errors_are_clear():
     model = tiny_model(teacher_dino_dim=0)
     camera = make_camera()
@@ -322,6 +340,9 @@ def test_render_errors_are_clear():
         model.render_feature_scales(two, [0.0])
     with pytest.raises(ValueError, match="unknown feature 'sam'"):
         model.feature_encoder_spec("sam")
+    model.config.feature_heads_autocast = "fp8"
+    with pytest.raises(ValueError, match="feature_heads_autocast must be off, float16 or bfloat16, got 'fp8'"):
+        model.render_feature_scales(camera, [0.0])
 
 
 def test_feature_dimension_mismatches_are_clear_errors():

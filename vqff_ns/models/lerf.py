@@ -16,6 +16,7 @@ features once per ray and runs only the scale-conditioned CLIP head per scale, a
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 from collections.abc import Sequence
@@ -79,6 +80,10 @@ class VQFFLerfModelConfig(NerfactoModelConfig):
     """Largest world scale rendered for export and relevancy with a CLIP-pyramid teacher (LERF: 1.5)."""
     num_feature_scales: int = 30
     """Number of scales of default_feature_scales(), used by export and the viewer's relevancy (LERF: 30)."""
+    feature_heads_autocast: Literal["off", "float16", "bfloat16"] = "float16"
+    """Precision of the CLIP and DINO heads in render_feature_scales on CUDA (export, viewer relevancy): the heads
+    are most of the export's render time and run on tensor cores under autocast; off evaluates them in float32.
+    Density, sampling and the hash grids stay in float32; training is not affected."""
     eval_clip_scale: float | None = None
     """Scale of the "clip" output in evaluation renders; None: the middle of the default feature scales."""
     clip_dim: int | None = None
@@ -304,7 +309,8 @@ class VQFFLerfModel(NerfactoModel):
         """Feature maps of one camera at several scales, the export's hot path.
 
         Per chunk of ``config.eval_num_rays_per_chunk`` rays: proposal sampling, density and the language hash grids
-        run once; only the scale-conditioned CLIP head runs once per scale. Renders in eval mode (restored after).
+        run once; only the scale-conditioned CLIP head runs once per scale, on CUDA under the autocast of
+        ``config.feature_heads_autocast``. Renders in eval mode (restored after).
 
         Args:
             camera: one camera (``cameras[i : i + 1]``).
@@ -340,13 +346,14 @@ class VQFFLerfModel(NerfactoModel):
                     rays = self.collider(rays)
                 samples = self._language_samples(*self._sample_density(rays))
                 features = self.language_field.encode(samples.positions)
-                if feature == "dino":
-                    rendered = self._render_mean(self.language_field.dino(features), samples.weights)
-                    out[0, start:end] = rendered.to(out)
-                    continue
-                for m, scale in enumerate(scale_list):
-                    scale_t = torch.full_like(samples.distances, scale)
-                    out[m, start:end] = self._render_clip(features, scale_t, samples.weights).to(out)
+                with self._heads_autocast():
+                    if feature == "dino":
+                        rendered = self._render_mean(self.language_field.dino(features), samples.weights)
+                        out[0, start:end] = rendered.to(out)
+                        continue
+                    for m, scale in enumerate(scale_list):
+                        scale_t = torch.full_like(samples.distances, scale)
+                        out[m, start:end] = self._render_clip(features, scale_t, samples.weights).to(out)
             return out.view(len(scale_list), height, width, dim)
         finally:
             self.train(was_training)
@@ -362,6 +369,15 @@ class VQFFLerfModel(NerfactoModel):
         return torch.cat([self.render_feature_scales(camera, [s], **kwargs) for s in scales])
 
     # -- helpers --------------------------------------------------------------------------------------------------
+
+    def _heads_autocast(self) -> contextlib.AbstractContextManager:
+        """Autocast for the language heads of feature renders (``config.feature_heads_autocast``; CUDA only)."""
+        setting = self.config.feature_heads_autocast
+        if setting not in ("off", "float16", "bfloat16"):
+            raise ValueError(f"feature_heads_autocast must be off, float16 or bfloat16, got {setting!r}")
+        if setting == "off" or self.device.type != "cuda":
+            return contextlib.nullcontext()
+        return torch.autocast("cuda", dtype=getattr(torch, setting))
 
     def _check_camera(self, camera: Cameras) -> Cameras:
         if not isinstance(camera, Cameras):
