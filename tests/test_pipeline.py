@@ -93,3 +93,20 @@ def test_cli_query_by_prompt_on_the_export(demo_run, tmp_path):
     args = ("query", "--vqff", out / "scene.vqff", "--prompt", PROMPT, "--output-dir", tmp_path / "q")
     assert cli(*args, "--threshold", report["threshold"]) == 0
     assert len(list((tmp_path / "q").glob("frame_*.png"))) == report["frames"]
+
+
+def test_export_with_inline_superpixels_equals_threaded_superpixels(demo_run, tmp_path):
+    field, out, _ = demo_run
+    if field != "langsplat":
+        pytest.skip("the superpixel threads are the exporter's, not the model's: one model checks them")
+    (load_config,) = (out / "outputs").rglob("config.yml")
+    files = {}
+    for workers in (1, 3):
+        files[workers] = tmp_path / f"workers{workers}.vqff"
+        args = ("export", "--load-config", load_config, "--output", files[workers], "--downscale", 2)
+        assert cli(*args, "--n-superpixels", 512, "--superpixel-workers", workers) == 0
+    a, b = VQFeatureField.load(files[1]), VQFeatureField.load(files[3])
+    assert a.frame_names == b.frame_names
+    np.testing.assert_array_equal(a.labels, b.labels)
+    np.testing.assert_array_equal(a.feature_set("clip").tables, b.feature_set("clip").tables)
+    np.testing.assert_array_equal(a.feature_set("clip").codebook, b.feature_set("clip").codebook)

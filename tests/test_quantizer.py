@@ -104,6 +104,43 @@ def test_resume_gives_the_same_file(synthetic_dir, tmp_path):
     assert not (tmp_path / "resumed.vqff.parts").exists()
 
 
+def test_superpixels_ahead_on_threads_give_the_same_file(synthetic_dir, tmp_path):
+    scene_dir, _ = synthetic_dir
+    inline_path = tmp_path / "inline.vqff"
+    quantize_scene(scene_dir, inline_path)  # a bound method: no superpixel_input, superpixels inline
+
+    source = PrecomputedFeatures(scene_dir / "images", scene_dir / "features", set_name="gt")
+    info = {"gt": FeatureSetInfo(scales=[float(v) for v in range(source.num_scales)])}
+    events = []
+
+    class Recording:
+        def __init__(self, size=None):
+            self.size = size
+
+        def superpixel_input(self, i):
+            events.append(("ahead", i))
+            image, size = source.superpixel_input(i)
+            return image, self.size or size
+
+        def __call__(self, i):
+            events.append(("frame", i))
+            return source(i)
+
+    ahead_path = tmp_path / "ahead.vqff"
+    quantize_frames(Recording(), len(source), info, CONFIG, ahead_path, progress=False, superpixel_workers=3)
+    assert ahead_path.read_bytes() == inline_path.read_bytes()
+    # Each batch of 4 asks for its superpixel images before rendering its first frame.
+    assert events[:5] == [("ahead", 0), ("ahead", 1), ("ahead", 2), ("ahead", 3), ("frame", 0)]
+    assert sorted(i for kind, i in events if kind == "ahead") == list(range(len(source)))
+
+    # A source that guesses the feature-map size wrong still gives the same file (recomputed at the right size).
+    wrong_path = tmp_path / "wrong.vqff"
+    quantize_frames(Recording((7, 9)), len(source), info, CONFIG, wrong_path, progress=False, superpixel_workers=2)
+    assert wrong_path.read_bytes() == inline_path.read_bytes()
+    with pytest.raises(ValueError, match="superpixel_workers must be >= 1"):
+        quantize_frames(source, len(source), info, CONFIG, tmp_path / "x.vqff", progress=False, superpixel_workers=0)
+
+
 def test_resume_refuses_a_different_job(synthetic_dir, tmp_path):
     scene_dir, _ = synthetic_dir
     source = PrecomputedFeatures(scene_dir / "images", scene_dir / "features", set_name="gt")

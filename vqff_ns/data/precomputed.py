@@ -119,6 +119,14 @@ class PrecomputedFeatures:
     def features(self, i: int) -> Float[ndarray, "M H W D"]:
         return np.asarray(self._open(i), dtype=np.float32)
 
+    def __call__(self, i: int) -> FrameInput:
+        """Frame i (the quantizer's ``FrameSource``)."""
+        return self.frame(i)
+
+    def superpixel_input(self, i: int) -> tuple[UInt8[ndarray, "H0 W0 3"], tuple[int, int]]:
+        """Frame i's image and feature-map size, so the quantizer computes superpixels ahead of its features."""
+        return load_image(self.images[i]), (self.height, self.width)
+
     def frame(self, i: int) -> FrameInput:
         return FrameInput(
             name=self.images[i].stem,

@@ -55,6 +55,9 @@ class ExportConfig:
     """For models without render_feature_scales: the output holding the feature map, e.g. 'clip'."""
     superpixel_image: Literal["rendered", "dataset"] = "rendered"
     """Superpixels on the rendered RGB (consistent with the field) or on the dataset image."""
+    superpixel_workers: int | None = None
+    """Threads computing a batch's superpixels while its feature maps render (None: one per CPU core, up to 16;
+    1: one frame at a time, inline). Does not change the file."""
     quantizer: QuantizerConfig = field(default_factory=QuantizerConfig)
     """Local and global quantization."""
     resume: bool = False
@@ -118,6 +121,7 @@ class FieldFrameSource:
         self.cameras.rescale_output_resolution(1.0 / config.downscale)
         self.stats = ExportStats()
         self.sets = self._feature_sets()
+        self._images: dict[int, UInt8[ndarray, "H W 3"]] = {}  # superpixel images given ahead, until rendered
 
     # ------------------------------------------------------------------ views
     def _cameras(self):
@@ -211,10 +215,31 @@ class FieldFrameSource:
 
     # ------------------------------------------------------------------ rendering
     @torch.no_grad()
+    def superpixel_input(self, i: int) -> tuple[UInt8[ndarray, "H W 3"], tuple[int, int]] | None:
+        """Frame i's superpixel image (rendered RGB or the dataset image) and its feature-map size, ahead of its
+        feature maps, so the quantizer computes superpixels while they render (``quantize_frames``). None with
+        ``output_name``: there the RGB and the features come from one render."""
+        if self.config.output_name is not None:
+            return None
+        self._images[i] = self._superpixel_image(i)
+        return self._images[i], (int(self.cameras.height[i]), int(self.cameras.width[i]))
+
+    def _superpixel_image(self, i: int) -> UInt8[ndarray, "H W 3"]:
+        if self.config.superpixel_image == "rendered":
+            t = time.perf_counter()
+            image = _to_uint8(self.model.get_outputs_for_camera(self.cameras[i : i + 1].to(self.device))["rgb"])
+            _sync(self.device)
+            self.stats.add("render_rgb", time.perf_counter() - t)
+            return image
+        from vqff_ns.data.precomputed import load_image
+
+        return load_image(self.image_paths[i])
+
+    @torch.no_grad()
     def __call__(self, i: int) -> FrameInput:
         camera = self.cameras[i : i + 1].to(self.device)
         features: dict[str, Tensor] = {}
-        image = None
+        image = self._images.pop(i, None)
         if self.config.output_name is not None:
             t = time.perf_counter()
             outputs = self.model.get_outputs_for_camera(camera)
@@ -238,15 +263,8 @@ class FieldFrameSource:
                 features[name] = self.model.render_feature_scales(camera, info.scales, feature=name).float()
                 _sync(self.device)
                 self.stats.add(f"render_{name}", time.perf_counter() - t)
-            if self.config.superpixel_image == "rendered":
-                t = time.perf_counter()
-                image = _to_uint8(self.model.get_outputs_for_camera(camera)["rgb"])
-                _sync(self.device)
-                self.stats.add("render_rgb", time.perf_counter() - t)
         if image is None:
-            from vqff_ns.data.precomputed import load_image
-
-            image = load_image(self.image_paths[i])
+            image = self._superpixel_image(i)
         c2w = np.eye(4, dtype=np.float32)
         c2w[:3] = self.cameras.camera_to_worlds[i].cpu().numpy()
         return FrameInput(self.frame_names[i], image, features, camera_to_world=c2w)
@@ -303,6 +321,7 @@ def export_pipeline(
         progress=progress,
         on_batch=on_batch,
         distributed=ctx,
+        superpixel_workers=config.superpixel_workers,
     )
     stats = source.stats
     stats.total_s = time.perf_counter() - t

@@ -14,11 +14,14 @@ recorded).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+import os
 import shutil
 import time
 from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -169,12 +172,27 @@ def _check_frame(frame: FrameInput, expected_sets: Sequence[str] | None) -> tupl
     return size
 
 
-def local_stage(frame: FrameInput, config: QuantizerConfig, expected_sets: Sequence[str] | None = None) -> LocalFrame:
-    """Superpixels and local quantization of one frame; afterwards its feature maps can be freed."""
+def local_stage(
+    frame: FrameInput,
+    config: QuantizerConfig,
+    expected_sets: Sequence[str] | None = None,
+    partition: Future | None = None,
+) -> LocalFrame:
+    """Superpixels and local quantization of one frame; afterwards its feature maps can be freed.
+
+    ``partition``: the frame's (labels, segments) being computed elsewhere (:func:`quantize_frames` computes them on
+    worker threads ahead of the frame); its "superpixels" time is then the time spent waiting for them. Labels of
+    another size than the feature maps are recomputed here.
+    """
     size = _check_frame(frame, expected_sets)
     device = torch.device(config.device)
     t = time.perf_counter()
-    labels, segments = frame_partition(frame.image, size, config)
+    if partition is None:
+        labels, segments = frame_partition(frame.image, size, config)
+    else:
+        labels, segments = partition.result()
+        if tuple(labels.shape) != tuple(size):  # the source guessed the feature-map size wrong: redo it here
+            labels, segments = frame_partition(frame.image, size, config)
     t_sp = time.perf_counter() - t
     t = time.perf_counter()
     labels_t = torch.from_numpy(labels).to(device)
@@ -495,7 +513,38 @@ class VQFFWriter:
 
 
 FrameSource = Callable[[int], FrameInput]
-"""Returns frame i (rendering or loading its features); called only for frames of unfinished batches."""
+"""Returns frame i (rendering or loading its features); called only for frames of unfinished batches.
+
+A source may also offer ``superpixel_input(i) -> (image, (H, W)) | None``: frame i's superpixel image and the size of
+its feature maps, cheaper than the frame itself (e.g. an RGB render without the feature maps). :func:`quantize_frames`
+then computes a batch's superpixels on worker threads while the source renders the features (skimage's SLIC releases
+the GIL); None means the source cannot tell ahead, and that frame's superpixels are computed inline.
+"""
+
+
+def default_superpixel_workers() -> int:
+    """Threads for superpixels ahead of the frames: the CPU cores this process may use, up to 16."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(16, cores))
+
+
+def _partition_ahead(
+    source: FrameSource, frames: range, config: QuantizerConfig, pool: ThreadPoolExecutor | None
+) -> dict[int, Future]:
+    """Submits the superpixels of ``frames`` to ``pool`` where the source offers their images ahead."""
+    ahead = getattr(source, "superpixel_input", None)
+    if pool is None or ahead is None or config.local_quantizer != "superpixel":
+        return {}
+    futures = {}
+    for i in frames:
+        given = ahead(i)
+        if given is not None:
+            image, size = given
+            futures[i] = pool.submit(frame_partition, image, tuple(int(x) for x in size), config)
+    return futures
 
 
 def quantize_frames(
@@ -510,11 +559,15 @@ def quantize_frames(
     progress: bool = True,
     on_batch: Callable[[int, QuantizedBatch], None] | None = None,
     distributed: DistributedContext | None = None,
+    superpixel_workers: int | None = None,
 ) -> VQFeatureField | None:
     """Quantizes ``num_frames`` frames from ``source`` batch by batch into ``output`` (resumable).
 
-    Peak memory holds one batch of feature maps. ``job`` identifies the run for resuming (defaults to the config,
-    frame count and feature sets). ``on_batch`` is called after each batch is written (e.g. for timing reports).
+    Peak memory holds one frame's feature maps plus one batch's local codebooks. ``job`` identifies the run for
+    resuming (defaults to the config, frame count and feature sets). ``on_batch`` is called after each batch is
+    written (e.g. for timing reports). ``superpixel_workers``: threads computing a batch's superpixels ahead of its
+    frames when the source offers ``superpixel_input`` (see :data:`FrameSource`); None: one per CPU core up to 16,
+    1: inline. The result does not depend on it.
 
     Distributed (``distributed``, default: the job :func:`vqff_ns.distributed.init_distributed` joined): a collective
     call on every rank. The unfinished batches are dealt round robin (rank r takes the r-th, (r + W)-th, ...), so
@@ -569,19 +622,31 @@ def quantize_frames(
     )
     # The bar shows this rank's frames (rank 0's only in a distributed run), counting finished batches as done.
     total = sum(frames_in(i) for i in mine) + (0 if ctx.is_distributed else sum(frames_in(i) for i in done))
+    workers = default_superpixel_workers() if superpixel_workers is None else int(superpixel_workers)
+    if workers < 1:
+        raise ValueError(f"superpixel_workers must be >= 1 (1: inline), got {superpixel_workers}")
     with (
         ctx.collective_errors(),
         Progress(*columns, disable=not progress or not ctx.is_main, transient=False) as bar,
+        ThreadPoolExecutor(workers, thread_name_prefix="superpixels")
+        if workers > 1
+        else contextlib.nullcontext() as pool,
     ):
         task = bar.add_task("frames", total=total, completed=total - sum(frames_in(i) for i in mine))
         for index in mine:
             local_frames, source_time = [], 0.0
-            for i in range(index * b, min(num_frames, (index + 1) * b)):
+            frames = range(index * b, min(num_frames, (index + 1) * b))
+            t = time.perf_counter()
+            partitions = _partition_ahead(source, frames, run_config, pool)
+            source_time += time.perf_counter() - t
+            for i in frames:
                 t = time.perf_counter()
                 frame = source(i)
                 source_time += time.perf_counter() - t
                 # Local quantization right away: only one frame's maps exist at a time (memory O(M H W D)).
-                local_frames.append(local_stage(frame, run_config, expected_sets=list(sets)))
+                local_frames.append(
+                    local_stage(frame, run_config, expected_sets=list(sets), partition=partitions.pop(i, None))
+                )
                 del frame
             batch = global_stage(local_frames, run_config)
             batch.timings = {"source": source_time, **batch.timings}

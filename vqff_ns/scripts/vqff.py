@@ -140,7 +140,7 @@ class Quantize:
             )
         t = time.perf_counter()
         vqff = quantize_frames(
-            source.frame,
+            source,
             len(source),
             {self.set_name: FeatureSetInfo(scales=scales, encoder=spec)},
             config,
@@ -242,6 +242,8 @@ class Export:
     """For other nerfstudio models: the output holding the feature map."""
     superpixel_image: str = "rendered"
     """Superpixels on the 'rendered' RGB or the 'dataset' image."""
+    superpixel_workers: int | None = None
+    """Threads computing superpixels while the feature maps render (default: one per CPU core, up to 16; 1: inline)."""
     quantization: Annotated[QuantizeArgs, tyro.conf.OmitArgPrefixes] = field(default_factory=QuantizeArgs)
     resume: bool = False
     """Continue an interrupted export from its last finished batch (with any number of torchrun ranks)."""
@@ -273,6 +275,7 @@ class Export:
             feature_sets=self.feature_sets,
             output_name=self.output_name,
             superpixel_image=self.superpixel_image,  # type: ignore[arg-type]
+            superpixel_workers=self.superpixel_workers,
             quantizer=self.quantization.config(),
             resume=self.resume,
         )
