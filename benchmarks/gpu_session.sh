@@ -48,6 +48,9 @@ lerf-export)
     tail -5 "$OUT/export_lerf.log"
     ;;
 langsplat)
+    # setup.sh reinstalls gsplat on every call, so its sources are newer than last call's objects and ninja rebuilds
+    # them (~170 s) on the first rasterization: do that before anything is timed.
+    python3 benchmarks/gsplat_warmup.py
     timeout 300 python3 benchmarks/langsplat_benchmark.py --preset gpu --device cuda --quiet --latent-dims 8 \
         --skip-parity --iterations "${LANGSPLAT_ITERS:-3000}" --workdir /tmp/langsplat \
         --output "$OUT/langsplat_train.json" 2>"$OUT/langsplat_train.log" | tail -12
