@@ -1,12 +1,15 @@
 #!/usr/bin/env bash
 # All GPU figures of docs/benchmarks.md in stages that fit the device tool's 10-minute calls, run back to back on
-# one warm machine (after `source .devtools/setup.sh`):
+# one warm machine (after `source .devtools/setup.sh`, which reinstalls gsplat: each call rebuilds its kernels, ~3 min,
+# so the stages that rasterize build them first, untimed):
 #
 #   bash benchmarks/gpu_session.sh lerf        # vqff-lerf: train (time-boxed), held-out cosine, 30-scale render,
-#                                              # then export benchmark; gsplat compiles meanwhile on other cores
+#                                              # then the export benchmark
 #   bash benchmarks/gpu_session.sh lerf-export # the same export timing on a short run (24 frames)
 #   bash benchmarks/gpu_session.sh langsplat   # vqff-langsplat: train, export benchmark; then semantic lifting
-#   bash benchmarks/gpu_session.sh eval        # ns-vqff eval tables; then the gpu-marked tests
+#   bash benchmarks/gpu_session.sh lifting     # semantic lifting alone (splatfacto, naive vs semantic figures)
+#   bash benchmarks/gpu_session.sh eval        # ns-vqff eval tables
+#   bash benchmarks/gpu_session.sh tests       # the gpu-marked tests
 #
 # Each step has its own timeout so that a stage ends (and its results come back) inside the call's limit. Results
 # go to $OUT as a few files (the tool returns at most 8): JSON reports, logs and one tar of the figures.
@@ -14,7 +17,7 @@ set -uo pipefail
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-bench_out}
 mkdir -p "$OUT"
-stage=${1:?usage: gpu_session.sh lerf|langsplat|eval}
+stage=${1:?usage: gpu_session.sh lerf|lerf-export|langsplat|lifting|eval|tests}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/machine.txt"
 lscpu | grep -m1 'Model name' | tee -a "$OUT/machine.txt"
 python3 -c "import torch; print('torch', torch.__version__)" | tee -a "$OUT/machine.txt"
@@ -24,18 +27,14 @@ python3 -c "import open3d" 2>/dev/null || export PYTHONPATH="$PWD/benchmarks/gpu
 
 case $stage in
 lerf)
-    # Timed work on cores 0-3, the gsplat build on 4-15 (it is needed by the next stage).
-    taskset -c 4-15 python3 benchmarks/gsplat_warmup.py >"$OUT/gsplat_warmup.log" 2>&1 &
-    export OMP_NUM_THREADS=4
-    timeout 420 taskset -c 0-3 python3 benchmarks/lerf_benchmark.py --preset gpu --device cuda \
-        --iterations "${LERF_ITERS:-4000}" --time-budget-s "${LERF_BUDGET_S:-180}" \
+    # vqff-lerf needs no gsplat. Training is time-boxed so that the export fits in the same call.
+    timeout 330 python3 benchmarks/lerf_benchmark.py --preset gpu --device cuda \
+        --iterations "${LERF_ITERS:-4000}" --time-budget-s "${LERF_BUDGET_S:-150}" \
         --scene-dir /tmp/lerf_scene --work-dir /tmp/lerf_runs --output "$OUT/lerf_gpu.json" 2>"$OUT/lerf_train.log"
-    cfg=$(find /tmp/lerf_runs -name config.yml | sort | tail -1)
-    timeout 240 taskset -c 0-3 python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 \
-        --work-dir /tmp/export_lerf --output "$OUT/export_lerf_gpu.json" --quiet 2>"$OUT/export_lerf.log"
+    cfg=$(find /tmp/lerf_runs/gpu -name config.yml | sort | tail -1)
+    timeout 220 python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 \
+        --work-dir /tmp/export_lerf --output "$OUT/export_lerf_gpu.json" 2>"$OUT/export_lerf.log"
     tail -5 "$OUT/export_lerf.log"
-    wait
-    tail -2 "$OUT/gsplat_warmup.log"
     ;;
 lerf-export)
     # Short of device time: a time-boxed vqff-lerf run on 24 frames, amortized renders only, then the export.
@@ -63,6 +62,13 @@ langsplat)
     cp /tmp/lifting/lifting.json "$OUT/" 2>/dev/null
     (cd /tmp/lifting && tar cf "$OUT/lifting_figures.tar" ./*.png)
     ;;
+lifting)
+    python3 benchmarks/gsplat_warmup.py
+    timeout 400 python3 benchmarks/lifting_benchmark.py --preset gpu --device cuda --quiet \
+        --output-dir /tmp/lifting 2>"$OUT/lifting.log" | tail -20
+    cp /tmp/lifting/lifting.json "$OUT/" 2>/dev/null
+    (cd /tmp/lifting && tar cf "$OUT/lifting_figures.tar" ./*.png)
+    ;;
 eval)
     timeout 60 python3 -m pytest -q -p no:cacheprovider tests/test_eval.py -m "not slow" 2>&1 | tail -3
     timeout 150 python3 -m vqff_ns.eval.cli --synthetic --device cuda --output-dir /tmp/eval_cpu_size \
@@ -72,7 +78,10 @@ eval)
     for d in eval_cpu_size eval_large; do
         [ -d /tmp/$d ] && (cd /tmp/$d && tar cf "$OUT/$d.tar" --exclude='*.vqff' .)
     done
-    timeout 100 python3 -m pytest -q -p no:cacheprovider tests -m gpu 2>&1 | tail -15
+    ;;
+tests)
+    python3 benchmarks/gsplat_warmup.py
+    timeout 400 python3 -m pytest -q -p no:cacheprovider tests -m gpu 2>&1 | tee "$OUT/gpu_tests.log" | tail -15
     ;;
 *)
     echo "unknown stage $stage" >&2

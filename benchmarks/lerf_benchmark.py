@@ -65,25 +65,10 @@ PRESETS = {
         dino=True,
         repeats=3,
     ),
-    # The export timing run when device time is short: the gpu preset's frames and model on 24 frames (export
-    # timings per frame do not depend on how long the field trained; its fidelity does, so report that from "gpu").
-    "gpu-export": dict(
-        scene=dict(
-            num_frames=24,
-            image_height=240,
-            image_width=320,
-            feature_downscale=4,
-            num_scales=8,
-            feature_dim=512,
-            noise_std=0.4 / 512**0.5,
-        ),
-        model=dict(eval_num_rays_per_chunk=1 << 15),
-        iterations=1000,
-        rays=4096,
-        dino=True,
-        repeats=2,
-    ),
 }
+# The export timing run when device time is short: the gpu preset on 24 frames (export timings per frame do not
+# depend on how long the field trained; its fidelity does, so report that from "gpu").
+PRESETS["gpu-export"] = {**PRESETS["gpu"], "scene": {**PRESETS["gpu"]["scene"], "num_frames": 24}, "repeats": 2}
 
 
 def sync(device: str) -> None:
