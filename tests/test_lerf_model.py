@@ -295,6 +295,14 @@ def test_render_feature_scales_equals_naive_per_scale_rendering():
     outputs = model.get_outputs_for_camera(camera)
     assert outputs["clip"].shape == (18, 24, 16) and outputs["dino"].shape == (18, 24, 8)
     torch.testing.assert_close(outputs["clip"], model.render_feature_scales(camera, [0.75])[0])
+    # The export's one-pass render of every set and the RGB equals the separate renders.
+    model.train()
+    maps, rgb = model.render_feature_sets(camera, {"clip": scales, "dino": [0.0]}, rgb=True)
+    assert model.training
+    torch.testing.assert_close(maps["clip"], out)
+    torch.testing.assert_close(maps["dino"], dino)
+    torch.testing.assert_close(rgb, outputs["rgb"])
+    assert model.render_feature_sets(camera, {"dino": []})[1] is None
 
 
 @pytest.mark.gpu
@@ -340,6 +348,10 @@ def test_render_errors_are_clear():
         model.render_feature_scales(two, [0.0])
     with pytest.raises(ValueError, match="unknown feature 'sam'"):
         model.feature_encoder_spec("sam")
+    with pytest.raises(ValueError, match="no feature set to render"):
+        model.render_feature_sets(camera, {})
+    with pytest.raises(ValueError, match="unknown feature 'sam'"):
+        model.render_feature_sets(camera, {"clip": [0.0], "sam": [0.0]})
     model.config.feature_heads_autocast = "fp8"
     with pytest.raises(ValueError, match="feature_heads_autocast must be off, float16 or bfloat16, got 'fp8'"):
         model.render_feature_scales(camera, [0.0])

@@ -122,6 +122,8 @@ class FieldFrameSource:
         self.stats = ExportStats()
         self.sets = self._feature_sets()
         self._images: dict[int, UInt8[ndarray, "H W 3"]] = {}  # superpixel images given ahead, until rendered
+        # Models that render all their feature sets (and the RGB) in one pass: vqff-lerf.
+        self._fused = config.output_name is None and hasattr(self.model, "render_feature_sets")
 
     # ------------------------------------------------------------------ views
     def _cameras(self):
@@ -218,8 +220,9 @@ class FieldFrameSource:
     def superpixel_input(self, i: int) -> tuple[UInt8[ndarray, "H W 3"], tuple[int, int]] | None:
         """Frame i's superpixel image (rendered RGB or the dataset image) and its feature-map size, ahead of its
         feature maps, so the quantizer computes superpixels while they render (``quantize_frames``). None with
-        ``output_name``: there the RGB and the features come from one render."""
-        if self.config.output_name is not None:
+        ``output_name`` and for models with ``render_feature_sets`` (vqff-lerf) on the rendered RGB: there the RGB
+        comes from the features' render, which costs far more than the superpixels."""
+        if self.config.output_name is not None or (self._fused and self.config.superpixel_image == "rendered"):
             return None
         self._images[i] = self._superpixel_image(i)
         return self._images[i], (int(self.cameras.height[i]), int(self.cameras.width[i]))
@@ -257,6 +260,18 @@ class FieldFrameSource:
                 image = _to_uint8(outputs["rgb"])
             _sync(self.device)
             self.stats.add("render_features", time.perf_counter() - t)
+        elif self._fused:
+            # One sampling pass for every set (and the RGB): the stage is "render" as a whole.
+            t = time.perf_counter()
+            want_rgb = image is None and self.config.superpixel_image == "rendered"
+            maps, rgb = self.model.render_feature_sets(
+                camera, {n: info.scales for n, info in self.sets.items()}, rgb=want_rgb
+            )
+            features = {name: feat.float() for name, feat in maps.items()}
+            if rgb is not None:
+                image = _to_uint8(rgb)
+            _sync(self.device)
+            self.stats.add("render", time.perf_counter() - t)
         else:
             for name, info in self.sets.items():
                 t = time.perf_counter()

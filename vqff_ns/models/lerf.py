@@ -19,7 +19,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, NamedTuple
@@ -30,6 +30,7 @@ import torch.nn.functional as F
 from jaxtyping import Float
 from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.cameras.rays import RayBundle, RaySamples
+from nerfstudio.field_components.field_heads import FieldHeadNames
 from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
 from nerfstudio.utils.rich_utils import CONSOLE
 from torch import Tensor
@@ -310,7 +311,8 @@ class VQFFLerfModel(NerfactoModel):
 
         Per chunk of ``config.eval_num_rays_per_chunk`` rays: proposal sampling, density and the language hash grids
         run once; only the scale-conditioned CLIP head runs once per scale, on CUDA under the autocast of
-        ``config.feature_heads_autocast``. Renders in eval mode (restored after).
+        ``config.feature_heads_autocast``. Renders in eval mode (restored after). :meth:`render_feature_sets` does
+        the same for several feature sets and the RGB image in one pass.
 
         Args:
             camera: one camera (``cameras[i : i + 1]``).
@@ -319,42 +321,90 @@ class VQFFLerfModel(NerfactoModel):
             dtype: dtype of the result (float16 halves the memory of large exports).
             output_device: where the result is assembled; None: the model's device.
         """
+        maps, _ = self.render_feature_sets(camera, {feature: scales}, dtype=dtype, output_device=output_device)
+        return maps[feature]
+
+    @torch.no_grad()
+    def render_feature_sets(
+        self,
+        camera: Cameras,
+        sets: Mapping[str, Sequence[float]],
+        *,
+        rgb: bool = False,
+        dtype: torch.dtype = torch.float32,
+        output_device: str | torch.device | None = None,
+    ) -> tuple[dict[str, Float[Tensor, "M H W D"]], Float[Tensor, "H W 3"] | None]:
+        """Several feature sets of one camera, and optionally its RGB image, from one sampling pass per chunk.
+
+        What the export renders for each view (``FieldFrameSource``): the proposal sampling, density and language
+        hash grids run once for all sets (and nerfacto's colour head once when ``rgb``), instead of once per set and
+        again for the image. Each map equals :meth:`render_feature_scales` of its set, and the image equals
+        ``get_outputs_for_camera(camera)["rgb"]``.
+
+        Args:
+            camera: one camera (``cameras[i : i + 1]``).
+            sets: feature set -> scales, e.g. ``{"clip": model.default_feature_scales(), "dino": [0.0]}``.
+            rgb: also render the RGB image.
+            dtype, output_device: as :meth:`render_feature_scales`.
+
+        Returns:
+            ({set: [M, H, W, D]}, the RGB image [H, W, 3] or None).
+        """
         camera = self._check_camera(camera)
-        scale_list = [float(s) for s in scales] if feature == "clip" else [0.0]
-        if feature == "clip":
-            if not scale_list:
-                raise ValueError("scales is empty; pass at least one scale (e.g. model.default_feature_scales())")
-            dim = self.clip_dim
-        elif feature == "dino":
-            if self.dino_dim == 0:
-                raise ValueError("this model has no DINO head (trained with --pipeline.datamanager.use-dino False)")
-            dim = self.dino_dim
-        else:
-            raise ValueError(f"unknown feature {feature!r}; vqff-lerf renders 'clip' and 'dino'")
+        if not sets:
+            raise ValueError("no feature set to render; pass e.g. {'clip': model.default_feature_scales()}")
+        plan: dict[str, list[float]] = {}
+        dims: dict[str, int] = {}
+        for feature, scales in sets.items():
+            if feature == "clip":
+                plan[feature] = [float(s) for s in scales]
+                if not plan[feature]:
+                    raise ValueError("scales is empty; pass at least one scale (e.g. model.default_feature_scales())")
+                dims[feature] = self.clip_dim
+            elif feature == "dino":
+                if self.dino_dim == 0:
+                    raise ValueError("this model has no DINO head (trained with --pipeline.datamanager.use-dino False)")
+                plan[feature], dims[feature] = [0.0], self.dino_dim
+            else:
+                raise ValueError(f"unknown feature {feature!r}; vqff-lerf renders 'clip' and 'dino'")
         was_training = self.training
         self.eval()
         try:
             bundle = camera.generate_rays(camera_indices=0, keep_shape=True)
             height, width = bundle.shape
             num_rays = height * width
-            out = torch.empty(len(scale_list), num_rays, dim, dtype=dtype, device=output_device or self.device)
+            device = output_device or self.device
+            out = {f: torch.empty(len(plan[f]), num_rays, dims[f], dtype=dtype, device=device) for f in plan}
+            image = torch.empty(num_rays, 3, device=self.device) if rgb else None
             chunk = self.config.eval_num_rays_per_chunk
             for start in range(0, num_rays, chunk):
                 rays = bundle.get_row_major_sliced_ray_bundle(start, start + chunk).to(self.device)
                 end = start + len(rays)
                 if self.collider is not None:
                     rays = self.collider(rays)
-                samples = self._language_samples(*self._sample_density(rays))
+                if image is None:
+                    ray_samples, weights = self._sample_density(rays)
+                else:
+                    # nerfacto's eval render, keeping its samples and weights for the language field.
+                    ray_samples, _, _ = self.proposal_sampler(rays, density_fns=self.density_fns)
+                    field_outputs = self.field.forward(ray_samples, compute_normals=self.config.predict_normals)
+                    weights = ray_samples.get_weights(field_outputs[FieldHeadNames.DENSITY])
+                    image[start:end] = self.renderer_rgb(rgb=field_outputs[FieldHeadNames.RGB], weights=weights)
+                samples = self._language_samples(ray_samples, weights)
                 features = self.language_field.encode(samples.positions)
                 with self._heads_autocast():
-                    if feature == "dino":
-                        rendered = self._render_mean(self.language_field.dino(features), samples.weights)
-                        out[0, start:end] = rendered.to(out)
-                        continue
-                    for m, scale in enumerate(scale_list):
-                        scale_t = torch.full_like(samples.distances, scale)
-                        out[m, start:end] = self._render_clip(features, scale_t, samples.weights).to(out)
-            return out.view(len(scale_list), height, width, dim)
+                    for feature, scales in plan.items():
+                        if feature == "dino":
+                            rendered = self._render_mean(self.language_field.dino(features), samples.weights)
+                            out[feature][0, start:end] = rendered.to(out[feature])
+                            continue
+                        for m, scale in enumerate(scales):
+                            scale_t = torch.full_like(samples.distances, scale)
+                            out[feature][m, start:end] = self._render_clip(features, scale_t, samples.weights).to(
+                                out[feature]
+                            )
+            maps = {f: out[f].view(len(plan[f]), height, width, dims[f]) for f in plan}
+            return maps, None if image is None else image.view(height, width, 3)
         finally:
             self.train(was_training)
 
