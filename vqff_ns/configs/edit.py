@@ -29,6 +29,7 @@ from nerfstudio.engine.trainer import TrainerConfig
 from nerfstudio.models.nerfacto import NerfactoModelConfig
 from nerfstudio.plugins.types import MethodSpecification
 
+from vqff_ns.configs.langsplat import splatfacto_optimizers
 from vqff_ns.lifting.datamanager import SemanticLiftingDataManagerConfig, SemanticLiftingFullImageDataManagerConfig
 from vqff_ns.lifting.pipeline import VQFFEditPipelineConfig
 from vqff_ns.lifting.splatfacto import EditSplatfactoModelConfig
@@ -54,32 +55,6 @@ def _nerfacto_optimizers() -> dict[str, dict]:
         "camera_opt": {
             "optimizer": AdamOptimizerConfig(lr=1e-3, eps=1e-15),
             "scheduler": ExponentialDecaySchedulerConfig(lr_final=1e-4, max_steps=5000),
-        },
-    }
-
-
-def _splatfacto_optimizers(max_steps: int) -> dict[str, dict]:
-    return {
-        "means": {
-            "optimizer": AdamOptimizerConfig(lr=1.6e-4, eps=1e-15),
-            "scheduler": ExponentialDecaySchedulerConfig(lr_final=1.6e-6, max_steps=max_steps),
-        },
-        "features_dc": {"optimizer": AdamOptimizerConfig(lr=0.0025, eps=1e-15), "scheduler": None},
-        "features_rest": {"optimizer": AdamOptimizerConfig(lr=0.0025 / 20, eps=1e-15), "scheduler": None},
-        "opacities": {"optimizer": AdamOptimizerConfig(lr=0.05, eps=1e-15), "scheduler": None},
-        "scales": {"optimizer": AdamOptimizerConfig(lr=0.005, eps=1e-15), "scheduler": None},
-        "quats": {"optimizer": AdamOptimizerConfig(lr=0.001, eps=1e-15), "scheduler": None},
-        "camera_opt": {
-            "optimizer": AdamOptimizerConfig(lr=1e-4, eps=1e-15),
-            "scheduler": ExponentialDecaySchedulerConfig(
-                lr_final=5e-7, max_steps=max_steps, warmup_steps=1000, lr_pre_warmup=0
-            ),
-        },
-        "bilateral_grid": {
-            "optimizer": AdamOptimizerConfig(lr=2e-3, eps=1e-15),
-            "scheduler": ExponentialDecaySchedulerConfig(
-                lr_final=1e-4, max_steps=max_steps, warmup_steps=1000, lr_pre_warmup=0
-            ),
         },
     }
 
@@ -133,7 +108,7 @@ def make_vqff_edit_method(base: Base) -> MethodSpecification:
             max_num_iterations=EDIT_ITERATIONS,
             mixed_precision=False,
             pipeline=pipeline,
-            optimizers=_splatfacto_optimizers(EDIT_ITERATIONS),
+            optimizers=splatfacto_optimizers(EDIT_ITERATIONS),
             viewer=ViewerConfig(num_rays_per_chunk=1 << 15),
             vis="viewer",
         )

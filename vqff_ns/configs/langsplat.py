@@ -29,8 +29,8 @@ from vqff_ns.models.langsplat import VQFFLangSplatModelConfig
 _MAX_ITERATIONS = 30000
 
 
-def langsplat_optimizers(max_steps: int = _MAX_ITERATIONS) -> dict[str, dict]:
-    """Optimizer and scheduler per parameter group: splatfacto's plus ``language_latents`` and ``language_decoder``.
+def splatfacto_optimizers(max_steps: int = _MAX_ITERATIONS) -> dict[str, dict]:
+    """splatfacto's optimizer and scheduler per parameter group (nerfstudio 1.1.5's values), for ``max_steps``.
 
     ``camera_opt`` and ``bilateral_grid`` are used only when those splatfacto options are on.
     """
@@ -44,11 +44,6 @@ def langsplat_optimizers(max_steps: int = _MAX_ITERATIONS) -> dict[str, dict]:
         "opacities": {"optimizer": AdamOptimizerConfig(lr=0.05, eps=1e-15), "scheduler": None},
         "scales": {"optimizer": AdamOptimizerConfig(lr=0.005, eps=1e-15), "scheduler": None},
         "quats": {"optimizer": AdamOptimizerConfig(lr=0.001, eps=1e-15), "scheduler": None},
-        "language_latents": {"optimizer": AdamOptimizerConfig(lr=0.0025, eps=1e-15), "scheduler": None},
-        "language_decoder": {
-            "optimizer": AdamOptimizerConfig(lr=1e-3, eps=1e-15),
-            "scheduler": ExponentialDecaySchedulerConfig(lr_final=1e-4, max_steps=max_steps),
-        },
         "camera_opt": {
             "optimizer": AdamOptimizerConfig(lr=1e-4, eps=1e-15),
             "scheduler": ExponentialDecaySchedulerConfig(
@@ -60,6 +55,18 @@ def langsplat_optimizers(max_steps: int = _MAX_ITERATIONS) -> dict[str, dict]:
             "scheduler": ExponentialDecaySchedulerConfig(
                 lr_final=1e-4, max_steps=max_steps, warmup_steps=1000, lr_pre_warmup=0
             ),
+        },
+    }
+
+
+def langsplat_optimizers(max_steps: int = _MAX_ITERATIONS) -> dict[str, dict]:
+    """:func:`splatfacto_optimizers` plus ``language_latents`` and ``language_decoder``."""
+    return {
+        **splatfacto_optimizers(max_steps),
+        "language_latents": {"optimizer": AdamOptimizerConfig(lr=0.0025, eps=1e-15), "scheduler": None},
+        "language_decoder": {
+            "optimizer": AdamOptimizerConfig(lr=1e-3, eps=1e-15),
+            "scheduler": ExponentialDecaySchedulerConfig(lr_final=1e-4, max_steps=max_steps),
         },
     }
 
