@@ -232,6 +232,37 @@ def test_rendered_features_match_ground_truth_better_than_chance(gt_run):
     assert cosine > 0.75, (cosine, chance)
 
 
+def test_export_source_renders_each_view_in_one_pass_as_the_separate_renders(gt_run):
+    from vqff_ns.export.exporter import ExportConfig, FieldFrameSource
+
+    trainer, config, _ = gt_run
+    pipeline = trainer.pipeline
+    paths = dict(load_config=config.get_base_dir() / "config.yml", output=Path("unused.vqff"))
+    pipeline.eval()  # as eval_setup leaves it
+    try:
+        for image in ("rendered", "dataset"):
+            export = ExportConfig(**paths, downscale=4, scales=[0.0, 0.7, 1.5], superpixel_image=image)
+            fused, separate = FieldFrameSource(pipeline, export), FieldFrameSource(pipeline, export)
+            separate._fused = False
+            assert fused._fused
+            ahead = fused.superpixel_input(1)
+            if image == "rendered":
+                assert ahead is None  # the RGB comes with the features' render
+            else:
+                height, width = int(fused.cameras.height[1]), int(fused.cameras.width[1])
+                assert ahead[1] == (height, width) and ahead[0].dtype == np.uint8
+            a, b = fused(1), separate(1)
+            np.testing.assert_array_equal(a.image, b.image)
+            assert list(a.features) == list(b.features) == ["clip"]
+            torch.testing.assert_close(a.features["clip"], b.features["clip"])
+            assert "render" in fused.stats.stages and "render_clip" in separate.stats.stages
+            fused.superpixel_input(2)
+            fused.drop_superpixel_inputs()
+            assert not fused._images
+    finally:
+        pipeline.train()
+
+
 def test_trained_run_loads_from_its_checkpoint(gt_run, monkeypatch, tmp_path):
     trainer, config, _ = gt_run
     from nerfstudio.configs.method_configs import all_methods

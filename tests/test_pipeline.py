@@ -95,16 +95,24 @@ def test_cli_query_by_prompt_on_the_export(demo_run, tmp_path):
     assert len(list((tmp_path / "q").glob("frame_*.png"))) == report["frames"]
 
 
-def test_export_with_inline_superpixels_equals_threaded_superpixels(demo_run, tmp_path):
+def test_export_with_inline_superpixels_equals_threaded_superpixels(demo_run, tmp_path, monkeypatch):
     field, out, _ = demo_run
     if field != "langsplat":
         pytest.skip("the superpixel threads are the exporter's, not the model's: one model checks them")
+    from vqff_ns.export.exporter import FieldFrameSource
+
+    ahead = []
+    original = FieldFrameSource.superpixel_input
+    monkeypatch.setattr(FieldFrameSource, "superpixel_input", lambda self, i: (ahead.append(i), original(self, i))[1])
     (load_config,) = (out / "outputs").rglob("config.yml")
     files = {}
     for workers in (1, 3):
         files[workers] = tmp_path / f"workers{workers}.vqff"
         args = ("export", "--load-config", load_config, "--output", files[workers], "--downscale", 2)
         assert cli(*args, "--n-superpixels", 512, "--superpixel-workers", workers) == 0
+        # With threads every frame's image is asked for ahead; inline, never.
+        assert len(ahead) == (0 if workers == 1 else VQFeatureField.load(files[workers]).num_frames)
+        ahead.clear()
     a, b = VQFeatureField.load(files[1]), VQFeatureField.load(files[3])
     assert a.frame_names == b.frame_names
     np.testing.assert_array_equal(a.labels, b.labels)

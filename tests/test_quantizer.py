@@ -139,6 +139,7 @@ def test_superpixels_ahead_on_threads_give_the_same_file(synthetic_dir, tmp_path
     assert wrong_path.read_bytes() == inline_path.read_bytes()
     with pytest.raises(ValueError, match="superpixel_workers must be >= 1"):
         quantize_frames(source, len(source), info, CONFIG, tmp_path / "x.vqff", progress=False, superpixel_workers=0)
+    assert not (tmp_path / "x.vqff.parts").exists()  # refused before anything was written
 
 
 def test_resume_refuses_a_different_job(synthetic_dir, tmp_path):

@@ -7,8 +7,10 @@ one batch of feature maps exists at a time and an interrupted export resumes fro
 Two kinds of model are exported:
 
 * models with the multi-scale seam (``vqff-lerf``, ``vqff-langsplat``): ``render_feature_scales(camera, scales,
-  feature=name) -> [M, H, W, D]``, ``default_feature_scales()``, ``feature_encoder_spec(name)`` and optionally
-  ``export_feature_sets() -> {name: scales or None}``;
+  feature=name) -> [M, H, W, D]``, ``default_feature_scales()``, ``feature_encoder_spec(name)``, optionally
+  ``export_feature_sets() -> {name: scales or None}`` and optionally ``render_feature_sets(camera, {name: scales},
+  rgb=...) -> ({name: maps}, rgb)``, which renders every set and the image in one pass (vqff-lerf) and is then used
+  instead of one render per set plus one for the RGB;
 * any other nerfstudio model, by naming the output of ``get_outputs_for_camera`` that holds a feature map
   (``--output-name``), exported as a single-scale feature set.
 
@@ -227,6 +229,10 @@ class FieldFrameSource:
         self._images[i] = self._superpixel_image(i)
         return self._images[i], (int(self.cameras.height[i]), int(self.cameras.width[i]))
 
+    def drop_superpixel_inputs(self) -> None:
+        """Forgets the images given ahead (``quantize_frames`` calls it after each batch)."""
+        self._images.clear()
+
     def _superpixel_image(self, i: int) -> UInt8[ndarray, "H W 3"]:
         if self.config.superpixel_image == "rendered":
             t = time.perf_counter()
@@ -285,6 +291,15 @@ class FieldFrameSource:
         return FrameInput(self.frame_names[i], image, features, camera_to_world=c2w)
 
 
+def _head_precision(model) -> dict[str, str]:
+    """``{"feature_heads_precision": ...}`` for models with autocast feature heads (vqff-lerf), else ``{}``."""
+    setting = getattr(model.config, "feature_heads_autocast", None)
+    if setting is None:
+        return {}
+    on_cuda = torch.device(model.device).type == "cuda"
+    return {"feature_heads_precision": setting if on_cuda and setting != "off" else "float32"}
+
+
 def export_pipeline(
     pipeline,
     config: ExportConfig,
@@ -320,6 +335,7 @@ def export_pipeline(
             "source": "ns-vqff export",
             "load_config": str(Path(config.load_config).resolve()),
             "method": type(pipeline.model).__name__,
+            **_head_precision(pipeline.model),
             "split": config.split,
             "downscale": config.downscale,
             "image_files": [str(p) for p in source.image_paths],

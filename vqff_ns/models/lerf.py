@@ -9,9 +9,10 @@ datamanager writes (``clip_scale + clip_scale_per_distance * distance``: a CLIP 
 depth, or a precomputed map's scale value); for rendering it is given. LERF renders and queries 30 scales from 0 to
 1.5 (:meth:`VQFFLerfModel.default_feature_scales`).
 
-Export reads the field through :meth:`VQFFLerfModel.render_feature_scales`, which samples density and hash-grid
-features once per ray and runs only the scale-conditioned CLIP head per scale, and the encoder spec through
-:meth:`VQFFLerfModel.feature_encoder_spec`.
+Export reads the field through :meth:`VQFFLerfModel.render_feature_sets` (CLIP at every scale, DINO and the RGB
+image from one pass: density and hash-grid features are sampled once per ray and only the scale-conditioned CLIP
+head runs per scale; :meth:`VQFFLerfModel.render_feature_scales` is the same for one set), and the encoder spec
+through :meth:`VQFFLerfModel.feature_encoder_spec`.
 """
 
 from __future__ import annotations
@@ -82,9 +83,10 @@ class VQFFLerfModelConfig(NerfactoModelConfig):
     num_feature_scales: int = 30
     """Number of scales of default_feature_scales(), used by export and the viewer's relevancy (LERF: 30)."""
     feature_heads_autocast: Literal["off", "float16", "bfloat16"] = "float16"
-    """Precision of the CLIP and DINO heads in render_feature_scales on CUDA (export, viewer relevancy): the heads
-    are most of the export's render time and run on tensor cores under autocast; off evaluates them in float32.
-    Density, sampling and the hash grids stay in float32; training is not affected."""
+    """Precision of the CLIP and DINO heads in render_feature_scales / render_feature_sets on CUDA (the export): the
+    heads are most of the export's render time and run on tensor cores under autocast; off evaluates them in
+    float32. Density, sampling and the hash grids stay in float32; training, evaluation renders and the viewer
+    (get_outputs) are not affected, so on CUDA their "clip" differs from the export's by the float16 rounding."""
     eval_clip_scale: float | None = None
     """Scale of the "clip" output in evaluation renders; None: the middle of the default feature scales."""
     clip_dim: int | None = None
@@ -345,7 +347,7 @@ class VQFFLerfModel(NerfactoModel):
             camera: one camera (``cameras[i : i + 1]``).
             sets: feature set -> scales, e.g. ``{"clip": model.default_feature_scales(), "dino": [0.0]}``.
             rgb: also render the RGB image.
-            dtype, output_device: as :meth:`render_feature_scales`.
+            dtype, output_device: as :meth:`render_feature_scales` (the RGB image too is put on ``output_device``).
 
         Returns:
             ({set: [M, H, W, D]}, the RGB image [H, W, 3] or None).
@@ -353,6 +355,7 @@ class VQFFLerfModel(NerfactoModel):
         camera = self._check_camera(camera)
         if not sets:
             raise ValueError("no feature set to render; pass e.g. {'clip': model.default_feature_scales()}")
+        self._heads_autocast()  # checks the setting before any rendering
         plan: dict[str, list[float]] = {}
         dims: dict[str, int] = {}
         for feature, scales in sets.items():
@@ -404,7 +407,7 @@ class VQFFLerfModel(NerfactoModel):
                                 out[feature]
                             )
             maps = {f: out[f].view(len(plan[f]), height, width, dims[f]) for f in plan}
-            return maps, None if image is None else image.view(height, width, 3)
+            return maps, None if image is None else image.view(height, width, 3).to(device)
         finally:
             self.train(was_training)
 

@@ -518,17 +518,20 @@ FrameSource = Callable[[int], FrameInput]
 A source may also offer ``superpixel_input(i) -> (image, (H, W)) | None``: frame i's superpixel image and the size of
 its feature maps, cheaper than the frame itself (e.g. an RGB render without the feature maps). :func:`quantize_frames`
 then computes a batch's superpixels on worker threads while the source renders the features (skimage's SLIC releases
-the GIL); None means the source cannot tell ahead, and that frame's superpixels are computed inline.
+the GIL); None means the source cannot tell ahead, and that frame's superpixels are computed inline. A source that
+keeps what it gave ahead (to reuse it in ``source(i)``) may offer ``drop_superpixel_inputs()``, called after every
+batch, also when the batch failed.
 """
 
 
-def default_superpixel_workers() -> int:
-    """Threads for superpixels ahead of the frames: the CPU cores this process may use, up to 16."""
+def default_superpixel_workers(processes_on_host: int = 1) -> int:
+    """Threads for superpixels ahead of the frames: this process's share of the CPU cores it may use (the host's
+    cores over ``processes_on_host``, e.g. torchrun's local world size), up to 16."""
     try:
         cores = len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
         cores = os.cpu_count() or 1
-    return max(1, min(16, cores))
+    return max(1, min(16, cores // max(1, processes_on_host)))
 
 
 def _partition_ahead(
@@ -538,6 +541,9 @@ def _partition_ahead(
     ahead = getattr(source, "superpixel_input", None)
     if pool is None or ahead is None or config.local_quantizer != "superpixel":
         return {}
+    # skimage loads its submodules lazily; import SLIC here, once, rather than racing to it from the threads.
+    import skimage.segmentation  # noqa: F401
+
     futures = {}
     for i in frames:
         given = ahead(i)
@@ -580,6 +586,8 @@ def quantize_frames(
     """
     if num_frames < 1:
         raise ValueError("no frames to quantize")
+    if superpixel_workers is not None and int(superpixel_workers) < 1:
+        raise ValueError(f"superpixel_workers must be >= 1 (1: inline), got {superpixel_workers}")
     for name in sets:
         if not name or "/" in name:
             raise ValueError(f"feature-set name {name!r} must be non-empty and contain no '/'")
@@ -622,9 +630,12 @@ def quantize_frames(
     )
     # The bar shows this rank's frames (rank 0's only in a distributed run), counting finished batches as done.
     total = sum(frames_in(i) for i in mine) + (0 if ctx.is_distributed else sum(frames_in(i) for i in done))
-    workers = default_superpixel_workers() if superpixel_workers is None else int(superpixel_workers)
-    if workers < 1:
-        raise ValueError(f"superpixel_workers must be >= 1 (1: inline), got {superpixel_workers}")
+    if superpixel_workers is not None:
+        workers = int(superpixel_workers)
+    else:  # under torchrun the ranks of a host share its cores
+        workers = default_superpixel_workers(
+            int(os.environ.get("LOCAL_WORLD_SIZE", ctx.world_size)) if ctx.is_distributed else 1
+        )
     with (
         ctx.collective_errors(),
         Progress(*columns, disable=not progress or not ctx.is_main, transient=False) as bar,
@@ -636,18 +647,23 @@ def quantize_frames(
         for index in mine:
             local_frames, source_time = [], 0.0
             frames = range(index * b, min(num_frames, (index + 1) * b))
-            t = time.perf_counter()
-            partitions = _partition_ahead(source, frames, run_config, pool)
-            source_time += time.perf_counter() - t
-            for i in frames:
+            try:
                 t = time.perf_counter()
-                frame = source(i)
+                partitions = _partition_ahead(source, frames, run_config, pool)
                 source_time += time.perf_counter() - t
-                # Local quantization right away: only one frame's maps exist at a time (memory O(M H W D)).
-                local_frames.append(
-                    local_stage(frame, run_config, expected_sets=list(sets), partition=partitions.pop(i, None))
-                )
-                del frame
+                for i in frames:
+                    t = time.perf_counter()
+                    frame = source(i)
+                    source_time += time.perf_counter() - t
+                    # Local quantization right away: only one frame's maps exist at a time (memory O(M H W D)).
+                    local_frames.append(
+                        local_stage(frame, run_config, expected_sets=list(sets), partition=partitions.pop(i, None))
+                    )
+                    del frame
+            finally:
+                drop = getattr(source, "drop_superpixel_inputs", None)
+                if drop is not None:
+                    drop()  # what the source kept for frames it did not get to (an error mid-batch)
             batch = global_stage(local_frames, run_config)
             batch.timings = {"source": source_time, **batch.timings}
             t = time.perf_counter()

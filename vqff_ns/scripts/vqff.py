@@ -266,6 +266,8 @@ class Export:
             raise ValueError(f"--split must be 'train', 'eval' or 'all', got {self.split!r}")
         if self.superpixel_image not in ("rendered", "dataset"):
             raise ValueError(f"--superpixel-image must be 'rendered' or 'dataset', got {self.superpixel_image!r}")
+        if self.superpixel_workers is not None and self.superpixel_workers < 1:
+            raise ValueError(f"--superpixel-workers must be >= 1 (1: inline), got {self.superpixel_workers}")
         config = ExportConfig(
             load_config=self.load_config,
             output=self.output,

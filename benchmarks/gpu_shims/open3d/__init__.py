@@ -23,7 +23,10 @@ def _read_point_cloud(path: str) -> SimpleNamespace:
                 break
         if header[0] != "ply" or "format ascii 1.0" not in header:
             raise ValueError(f"{path}: the open3d stand-in reads ASCII PLY only (header: {header[:2]})")
-        count = next(int(h.split()[2]) for h in header if h.startswith("element vertex"))
+        counts = [int(h.split()[2]) for h in header if h.startswith("element vertex")]
+        if not counts:
+            raise ValueError(f"{path}: PLY header has no 'element vertex' line")
+        count = counts[0]
         names = [h.split()[2] for h in header if h.startswith("property")]
         table = np.loadtxt(f, dtype=np.float64, max_rows=count, ndmin=2) if count else np.zeros((0, len(names)))
     columns = {name: table[:, i] for i, name in enumerate(names)}
