@@ -19,7 +19,7 @@ import pytest
 import torch
 from PIL import Image
 
-from vqff_ns.lifting.composite import CompositeConfig, composite, write_composited_dataset
+from vqff_ns.lifting.composite import CompositeConfig, composite, to_float, write_composited_dataset
 from vqff_ns.lifting.datamanager import SemanticLiftingConfig
 from vqff_ns.lifting.editors import (
     EditView,
@@ -453,8 +453,8 @@ def test_in_loop_editor_updates_views_and_reapplies_the_mask(scene, original_run
 # ----------------------------------------------------------------------------------------------------------------------
 
 
-@pytest.mark.slow
-def test_ray_datamanager_trains_nerfacto_on_lifted_images(scene, tmp_path, offline_torch_home):
+def nerfacto_edit_config(scene, tmp_path, lifting: SemanticLiftingConfig, iterations: int = 3):
+    """``vqff-edit-nerfacto`` at the tiny nerfacto settings of the tests, on ``scene``, without a source run."""
     import copy
 
     from conftest import tiny_nerfacto_config
@@ -462,7 +462,7 @@ def test_ray_datamanager_trains_nerfacto_on_lifted_images(scene, tmp_path, offli
     from vqff_ns.configs.edit import vqff_edit_nerfacto
 
     config = copy.deepcopy(vqff_edit_nerfacto.config)
-    tiny = tiny_nerfacto_config(scene.data, tmp_path, iterations=3)
+    tiny = tiny_nerfacto_config(scene.data, tmp_path, iterations=iterations)
     config.data, config.output_dir, config.machine, config.vis, config.viewer = (
         tiny.data,
         tiny.output_dir,
@@ -476,7 +476,15 @@ def test_ray_datamanager_trains_nerfacto_on_lifted_images(scene, tmp_path, offli
     config.pipeline.model = tiny.pipeline.model
     dm = config.pipeline.datamanager
     dm.data, dm.train_num_rays_per_batch, dm.eval_num_rays_per_batch = scene.data, 256, 256
-    dm.lifting = lifting_config(scene, "semantic")
+    dm.lifting = lifting
+    return config
+
+
+@pytest.mark.slow
+def test_ray_datamanager_trains_nerfacto_on_lifted_images(scene, tmp_path, offline_torch_home):
+    import copy
+
+    config = nerfacto_edit_config(scene, tmp_path, lifting_config(scene, "semantic"))
     with one_thread(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
         trainer, _ = train_run(config)
@@ -494,6 +502,25 @@ def test_ray_datamanager_trains_nerfacto_on_lifted_images(scene, tmp_path, offli
     bad.train_num_images_to_sample_from = 4
     with pytest.raises(ValueError, match="train-num-images-to-sample-from at -1"):
         bad.setup(device="cpu", test_mode="val")
+
+
+@pytest.mark.slow
+def test_in_loop_editor_on_nerfacto_updates_views_inside_the_mask(scene, tmp_path, offline_torch_home):
+    lifting = lifting_config(scene, "semantic", RecolourEditorConfig(in_loop=True), edit_every=1, edits_per_update=2)
+    with one_thread(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        trainer, _ = train_run(nerfacto_edit_config(scene, tmp_path, lifting))
+    dm = trainer.pipeline.datamanager
+    state = dm.lifting
+    assert state.updates == 6  # before steps 0, 1, 2: two views each (0-5)
+    for i in range(6):
+        original = to_float(state.originals[i]).cpu()
+        current = to_float(dm._train_image(i)).cpu()
+        outside = (state.mask(i, tuple(original.shape[:2])) == 0).cpu()
+        torch.testing.assert_close(current[outside], original[outside], atol=1e-2, rtol=0)  # uint8 round trip
+        assert (current[~outside] - original[~outside]).abs().max() > 0.1  # the render, recoloured, landed
+    untouched = 7
+    assert torch.equal(dm._train_image(untouched).cpu(), state.originals[untouched].cpu())
 
 
 def test_find_checkpoint_errors(tmp_path):
