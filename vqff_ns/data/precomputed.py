@@ -7,7 +7,7 @@ and the teacher-feature source that trains fields on given 2D features.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -59,6 +59,8 @@ class PrecomputedFeatures:
     images_dir: Path
     features_dir: Path
     set_name: str = "features"
+    _ahead: dict[int, ndarray] = field(default_factory=dict, init=False, repr=False, compare=False)
+    """Images read by superpixel_input, until their frame is read."""
 
     def __post_init__(self) -> None:
         self.images = list_images(self.images_dir)
@@ -125,11 +127,17 @@ class PrecomputedFeatures:
 
     def superpixel_input(self, i: int) -> tuple[UInt8[ndarray, "H0 W0 3"], tuple[int, int]]:
         """Frame i's image and feature-map size, so the quantizer computes superpixels ahead of its features."""
-        return load_image(self.images[i]), (self.height, self.width)
+        self._ahead[i] = load_image(self.images[i])
+        return self._ahead[i], (self.height, self.width)
+
+    def drop_superpixel_inputs(self) -> None:
+        """Forgets the images read ahead (the quantizer calls it after each batch)."""
+        self._ahead.clear()
 
     def frame(self, i: int) -> FrameInput:
+        image = self._ahead.pop(i, None)
         return FrameInput(
             name=self.images[i].stem,
-            image=load_image(self.images[i]),
+            image=load_image(self.images[i]) if image is None else image,
             features={self.set_name: torch.from_numpy(self.features(i))},
         )
