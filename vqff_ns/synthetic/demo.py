@@ -95,6 +95,7 @@ def run_demo(
     from vqff_ns.query.masks import QueryEngine
     from vqff_ns.synthetic import load_ground_truth
     from vqff_ns.synthetic.pipeline import (
+        SYNTHETIC_ROOM_LERF,
         TextSceneConfig,
         downsample_mask,
         langsplat_trainer_config,
@@ -151,7 +152,9 @@ def run_demo(
 
         t = time.perf_counter()
         if field == "lerf":
-            trainer_config = lerf_trainer_config(scene_dir, output_dir / "outputs", iterations, device=device)
+            trainer_config = lerf_trainer_config(
+                scene_dir, output_dir / "outputs", iterations, device=device, model_overrides=SYNTHETIC_ROOM_LERF
+            )
         else:
             trainer_config = langsplat_trainer_config(scene_dir, output_dir / "outputs", iterations, device=device)
         run_config = train(trainer_config)
