@@ -20,7 +20,7 @@ from nerfstudio.models.splatfacto import SplatfactoModel, SplatfactoModelConfig
 from torch import Tensor
 
 from vqff_ns.models.lpips import lazy_lpips
-from vqff_ns.models.splats import seed_colours_off_cuda, splat_view
+from vqff_ns.models.splats import rasterize_splats, seed_colours_off_cuda, splat_colours, splat_view
 
 
 @dataclass
@@ -55,46 +55,13 @@ class EditSplatfactoModel(SplatfactoModel):
             raise ValueError(f"get_outputs takes a nerfstudio Cameras, got {type(camera).__name__}")
         if self._uses_gsplat():
             return super().get_outputs(camera)
-        from vqff_ns.render.rasterize import rasterize
-
         view = splat_view(self, camera)
         if view is None:  # the crop box holds no Gaussian
             return self.get_empty_outputs(int(camera.width.item()), int(camera.height.item()), self.background_color)
-        viewmats, Ks, W, H, crop_ids = view
-
-        def crop(x: Tensor) -> Tensor:
-            return x if crop_ids is None else x[crop_ids]
-
+        H, W = view[3], view[2]
         render_mode = "RGB+ED" if self.config.output_depth_during_training or not self.training else "RGB"
-        colors = torch.cat((crop(self.features_dc)[:, None, :], crop(self.features_rest)), dim=1)
-        sh_degree = None
-        if self.config.sh_degree > 0:
-            sh_degree = min(self.step // self.config.sh_degree_interval, self.config.sh_degree)
-        else:
-            colors = torch.sigmoid(colors).squeeze(1)
-        render, alpha, self.info = rasterize(
-            means=crop(self.means),
-            quats=crop(self.quats),
-            scales=torch.exp(crop(self.scales)),
-            opacities=torch.sigmoid(crop(self.opacities)).squeeze(-1),
-            colors=colors,
-            viewmats=viewmats,
-            Ks=Ks,
-            width=W,
-            height=H,
-            backend="torch",
-            near_plane=0.01,
-            far_plane=1e10,
-            render_mode=render_mode,  # type: ignore[arg-type]
-            sh_degree=sh_degree,
-            absgrad=self.strategy.absgrad,
-            rasterize_mode=self.config.rasterize_mode,
-            chunk_elements=self.config.torch_chunk_elements,
-        )
-        if self.training:
-            self.strategy.step_pre_backward(
-                self.gauss_params, self.optimizers, self.strategy_state, self.step, self.info
-            )
+        colors, sh_degree = splat_colours(self)
+        render, alpha = rasterize_splats(self, view, colors, sh_degree, render_mode=render_mode, backend="torch")
         background = self._get_background_color()
         rgb = torch.clamp(render[..., :3] + (1 - alpha) * background, 0.0, 1.0)
         if self.config.use_bilateral_grid and self.training:

@@ -62,36 +62,28 @@ def build_lifting_scene(
     output_dir: Path, config: LiftingSceneConfig | None = None, device: str = "cpu"
 ) -> LiftingScene:
     """Writes the dataset to ``output_dir/scene`` and its VQ-FF to ``output_dir/scene.vqff``."""
-    import torch
-
     from vqff_ns.data.precomputed import PrecomputedFeatures
     from vqff_ns.encoders import OpenCLIPEncoderConfig
     from vqff_ns.quantize.kmeans import KMeansConfig
     from vqff_ns.quantize.quantizer import FeatureSetInfo, QuantizerConfig, quantize_frames
     from vqff_ns.quantize.superpixels import SuperpixelConfig
-    from vqff_ns.synthetic import SyntheticScene, SyntheticSceneConfig
+    from vqff_ns.synthetic.pipeline import text_embedding_scene, write_seed_points
 
     config = config or LiftingSceneConfig()
     output_dir = Path(output_dir)
     encoder = OpenCLIPEncoderConfig(model_name=config.clip_model, pretrained=None).setup(device=device)
-    scene_config = SyntheticSceneConfig(
+    scene = text_embedding_scene(
+        encoder,
         num_frames=config.num_frames,
         image_height=config.image_height,
         image_width=config.image_width,
         feature_downscale=config.feature_downscale,
         num_scales=config.num_scales,
-        feature_dim=encoder.dim,
         seed=config.seed,
         **config.scene_overrides,
     )
-    names = SyntheticScene(scene_config).instance_names
-    with torch.no_grad():
-        text = encoder.encode_text(names).float().cpu().numpy()
-    scene = SyntheticScene(scene_config, embeddings=dict(zip(names, text, strict=True)))
     data = scene.write(output_dir / "scene", write_features=True)
     if config.seed_points_stride > 0:
-        from vqff_ns.synthetic.pipeline import write_seed_points
-
         write_seed_points(scene, data, config.seed_points_stride)
     source = PrecomputedFeatures(data / "images", data / "features", set_name="clip")
     quantizer = QuantizerConfig(

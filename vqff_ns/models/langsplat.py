@@ -45,7 +45,7 @@ from torch.nn import Parameter
 from vqff_ns.data.langsplat_datamanager import LANGUAGE_METADATA_KEY
 from vqff_ns.data.regions import SEMANTIC_LEVELS
 from vqff_ns.models.lpips import lazy_lpips
-from vqff_ns.models.splats import seed_colours_off_cuda, splat_view
+from vqff_ns.models.splats import rasterize_splats, seed_colours_off_cuda, splat_colours, splat_view
 
 EXTRA_STATE_VERSION = 1
 """Version of the teacher description stored in checkpoints (``get_extra_state``)."""
@@ -203,51 +203,25 @@ class VQFFLangSplatModel(SplatfactoModel):
         splatfacto's camera handling around :func:`vqff_ns.render.rasterize`, device-agnostic.
         Returns (render [1, H, W, X], alpha [1, H, W, 1], H, W).
         """
-        from vqff_ns.render.rasterize import rasterize
-
         view = splat_view(self, camera)
         if view is None:
             return None
-        viewmats, Ks, W, H, crop_ids = view
-
-        def crop(x: Tensor) -> Tensor:
-            return x if crop_ids is None else x[crop_ids]
-
-        latents = crop(self.language_latents).reshape(-1, self.num_levels * self.config.latent_dim)
-        sh_degree = None
+        latents = self.language_latents.reshape(-1, self.num_levels * self.config.latent_dim)
         if rgb:
-            colors = torch.cat((crop(self.features_dc)[:, None, :], crop(self.features_rest)), dim=1)
-            if self.config.sh_degree > 0:
-                sh_degree = min(self.step // self.config.sh_degree_interval, self.config.sh_degree)
-            else:
-                colors = torch.sigmoid(colors).squeeze(1)  # [N, 1, 3] -> [N, 3]
+            colors, sh_degree = splat_colours(self)
             features = latents
         else:
-            colors, features = latents, None
-        render, alpha, self.info = rasterize(
-            means=crop(self.means),
-            quats=crop(self.quats),
-            scales=torch.exp(crop(self.scales)),
-            opacities=torch.sigmoid(crop(self.opacities)).squeeze(-1),
-            colors=colors,
+            colors, sh_degree, features = latents, None, None
+        render, alpha = rasterize_splats(
+            self,
+            view,
+            colors,
+            sh_degree,
             features=features,
-            viewmats=viewmats,
-            Ks=Ks,
-            width=W,
-            height=H,
+            render_mode=render_mode,
             backend=self.config.rasterize_backend,
-            near_plane=0.01,
-            far_plane=1e10,
-            render_mode=render_mode,  # type: ignore[arg-type]
-            sh_degree=sh_degree,
-            absgrad=self.strategy.absgrad,
-            rasterize_mode=self.config.rasterize_mode,
-            chunk_elements=self.config.torch_chunk_elements,
         )
-        if self.training:
-            self.strategy.step_pre_backward(
-                self.gauss_params, self.optimizers, self.strategy_state, self.step, self.info
-            )
+        H, W = view[3], view[2]
         return render, alpha, H, W
 
     def get_outputs(self, camera: Cameras) -> dict[str, Tensor | list]:

@@ -64,3 +64,60 @@ def splat_view(
     if model.config.rasterize_mode not in ("antialiased", "classic"):
         raise ValueError(f"unknown rasterize_mode {model.config.rasterize_mode!r}; use 'classic' or 'antialiased'")
     return viewmats, Ks, W, H, crop_ids
+
+
+def splat_colours(model: SplatfactoModel) -> tuple[Tensor, int | None]:
+    """splatfacto's per-Gaussian colours for rasterizing and the SH degree of the current step: SH coefficients
+    [N, K, 3] with ``sh_degree > 0``, else sigmoid RGB [N, 3] and None."""
+    colors = torch.cat((model.features_dc[:, None, :], model.features_rest), dim=1)
+    if model.config.sh_degree > 0:
+        return colors, min(model.step // model.config.sh_degree_interval, model.config.sh_degree)
+    return torch.sigmoid(colors).squeeze(1), None
+
+
+def rasterize_splats(
+    model: SplatfactoModel,
+    view: tuple[Tensor, Tensor, int, int, Tensor | None],
+    colors: Tensor,
+    sh_degree: int | None = None,
+    *,
+    features: Tensor | None = None,
+    render_mode: str = "RGB",
+    backend: str = "torch",
+) -> tuple[Float[Tensor, "1 H W X"], Float[Tensor, "1 H W 1"]]:
+    """Rasterizes ``model``'s Gaussians for one :func:`splat_view` with :func:`vqff_ns.render.rasterize`, as
+    splatfacto does: the view's crop applied to the Gaussians and to ``colors`` / ``features`` (per Gaussian), the
+    rasterization info kept in ``model.info`` and, in training, the densification strategy's pre-backward step.
+    Returns (render, alpha)."""
+    from vqff_ns.render.rasterize import rasterize
+
+    viewmats, Ks, W, H, crop_ids = view
+
+    def crop(x: Tensor) -> Tensor:
+        return x if crop_ids is None else x[crop_ids]
+
+    render, alpha, model.info = rasterize(
+        means=crop(model.means),
+        quats=crop(model.quats),
+        scales=torch.exp(crop(model.scales)),
+        opacities=torch.sigmoid(crop(model.opacities)).squeeze(-1),
+        colors=crop(colors),
+        features=None if features is None else crop(features),
+        viewmats=viewmats,
+        Ks=Ks,
+        width=W,
+        height=H,
+        backend=backend,  # type: ignore[arg-type]
+        near_plane=0.01,
+        far_plane=1e10,
+        render_mode=render_mode,  # type: ignore[arg-type]
+        sh_degree=sh_degree,
+        absgrad=model.strategy.absgrad,
+        rasterize_mode=model.config.rasterize_mode,
+        chunk_elements=model.config.torch_chunk_elements,
+    )
+    if model.training:
+        model.strategy.step_pre_backward(
+            model.gauss_params, model.optimizers, model.strategy_state, model.step, model.info
+        )
+    return render, alpha

@@ -81,31 +81,38 @@ class TextSceneConfig:
     None: no point cloud."""
 
 
-def write_text_scene(config: TextSceneConfig, output_dir: Path, device: str = "cpu") -> Path:
-    """Writes the scene (nerfstudio dataset + ground truth + features + encoder spec) and returns its folder."""
+def text_embedding_scene(encoder, **scene_config: Any):
+    """The synthetic scene (``SyntheticSceneConfig(**scene_config)``) whose ground-truth features are ``encoder``'s
+    text embeddings of its instance names."""
     import torch
 
-    from vqff_ns.encoders import OpenCLIPEncoderConfig
     from vqff_ns.synthetic import SyntheticScene, SyntheticSceneConfig
+
+    config = SyntheticSceneConfig(feature_dim=encoder.dim, **scene_config)
+    names = SyntheticScene(config).instance_names
+    with torch.no_grad():
+        text = encoder.encode_text(names).float().cpu().numpy()
+    return SyntheticScene(config, embeddings=dict(zip(names, text, strict=True)))
+
+
+def write_text_scene(config: TextSceneConfig, output_dir: Path, device: str = "cpu") -> Path:
+    """Writes the scene (nerfstudio dataset + ground truth + features + encoder spec) and returns its folder."""
+    from vqff_ns.encoders import OpenCLIPEncoderConfig
     from vqff_ns.vqff import write_atomic
 
     encoder = OpenCLIPEncoderConfig(model_name=config.clip_model, pretrained=config.clip_pretrained).setup(
         device=device
     )
-    scene_config = SyntheticSceneConfig(
+    scene = text_embedding_scene(
+        encoder,
         num_frames=config.num_frames,
         image_height=config.image_size[0],
         image_width=config.image_size[1],
         num_scales=config.num_scales,
-        feature_dim=encoder.dim,
         fov_degrees=config.fov_degrees,
         arc_degrees=config.arc_degrees,
         seed=config.seed,
     )
-    names = SyntheticScene(scene_config).instance_names
-    with torch.no_grad():
-        text = encoder.encode_text(names).float().cpu().numpy()
-    scene = SyntheticScene(scene_config, embeddings=dict(zip(names, text, strict=True)))
     scene_dir = scene.write(Path(output_dir), write_features=True)
     write_atomic(scene_dir / ENCODER_SPEC_FILE, json.dumps(encoder.spec(), indent=2).encode())
     if config.seed_points_stride:
