@@ -93,7 +93,7 @@ def build_lifting_scene(
     )
     path = output_dir / "scene.vqff"
     quantize_frames(
-        source.frame,
+        source,
         len(source),
         {"clip": FeatureSetInfo(scales=[float(s) for s in scene.scales], encoder=encoder.spec())},
         quantizer,

@@ -138,7 +138,7 @@ def run_demo(
         features = PrecomputedFeatures(scene_dir / "images", scene_dir / "features", set_name="clip")
         t = time.perf_counter()
         vqff = quantize_frames(
-            features.frame,
+            features,
             len(features),
             {"clip": FeatureSetInfo(scales=[float(s) for s in truth.scales], encoder=spec)},
             quantizer,
