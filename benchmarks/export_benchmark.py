@@ -122,20 +122,26 @@ def bench_run(load_config: Path, args) -> dict:
         with_masks.append(times[-1] + time.perf_counter() - t)
     pos_t = torch.as_tensor(positive, device=device)
     neg_t = torch.as_tensor(negatives, device=device)
+    if args.checkpoint is not None:  # the export's figures survive a query comparison that runs out of time
+        args.checkpoint(report)
     render_relevancy(source, name, pos_t, neg_t, frames=1)  # warm up (kernels, allocator)
-    render_s, render_best = render_relevancy(source, name, pos_t, neg_t)
+    rendered = frames if args.render_frames is None else min(frames, args.render_frames)
+    render_s, render_best = render_relevancy(source, name, pos_t, neg_t, frames=rendered)
+    # Rendering costs the same for every view, so with --render-frames the all-frames time is extrapolated.
+    render_all_s = render_s * frames / rendered
     report["query"] = {
         "feature_set": name,
         "prompt": origin,
         "frames": frames,
+        "rendered_frames": rendered,
         "scales": len(source.sets[name].scales),
         "vqff_ms_all_frames": 1e3 * min(times),
         "vqff_with_masks_ms_all_frames": 1e3 * min(with_masks),
-        "render_ms_all_frames": 1e3 * render_s,
-        "render_ms_per_frame": 1e3 * render_s / frames,
-        "speedup": render_s / min(times),
-        "speedup_with_masks": render_s / min(with_masks),
-        "same_best_scale_fraction": float(np.mean(render_best == result.best_scale)),
+        "render_ms_all_frames": 1e3 * render_all_s,
+        "render_ms_per_frame": 1e3 * render_s / rendered,
+        "speedup": render_all_s / min(times),
+        "speedup_with_masks": render_all_s / min(with_masks),
+        "same_best_scale_fraction": float(np.mean(render_best == result.best_scale[:rendered])),
     }
     del pipeline, source, engine
     if device.type == "cuda":
@@ -177,14 +183,27 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5, help="timed repeats of the VQ-FF query (best kept)")
     parser.add_argument("--work-dir", type=Path, default=Path("bench_out/export"))
     parser.add_argument("--output", type=Path, default=None)
+    parser.add_argument(
+        "--render-frames",
+        type=int,
+        default=None,
+        help="render this many frames for the query comparison and extrapolate to all (default: all frames)",
+    )
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args()
-    reports = [bench_run(Path(c), args) for c in args.load_config]
     device = torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu"
-    result = {"device": device, "torch": torch.__version__, "runs": reports}
-    if args.output is not None:
-        args.output.parent.mkdir(parents=True, exist_ok=True)
-        args.output.write_text(json.dumps(result, indent=2))
+    reports: list[dict] = []
+
+    def write(partial: dict | None = None) -> None:
+        if args.output is not None:
+            runs = reports + ([partial] if partial is not None else [])
+            args.output.parent.mkdir(parents=True, exist_ok=True)
+            args.output.write_text(json.dumps({"device": device, "torch": torch.__version__, "runs": runs}, indent=2))
+
+    args.checkpoint = write
+    for c in args.load_config:
+        reports.append(bench_run(Path(c), args))
+        write()
     print(markdown(reports, device))
     sys.stdout.flush()
 

@@ -10,6 +10,7 @@
 #   bash benchmarks/gpu_session.sh lifting     # semantic lifting alone (splatfacto, naive vs semantic figures)
 #   bash benchmarks/gpu_session.sh eval        # ns-vqff eval tables
 #   bash benchmarks/gpu_session.sh tests       # the gpu-marked tests
+#   bash benchmarks/gpu_session.sh finish      # right after lerf: lifting, gpu tests, vqff-langsplat export again
 #
 # Each step has its own timeout so that a stage ends (and its results come back) inside the call's limit. Results
 # go to $OUT as a few files (the tool returns at most 8): JSON reports, logs and one tar of the figures.
@@ -17,7 +18,7 @@ set -uo pipefail
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-bench_out}
 mkdir -p "$OUT"
-stage=${1:?usage: gpu_session.sh lerf|lerf-export|langsplat|lifting|eval|tests}
+stage=${1:?usage: gpu_session.sh lerf|lerf-export|langsplat|lifting|eval|tests|finish}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/machine.txt"
 lscpu | grep -m1 'Model name' | tee -a "$OUT/machine.txt"
 python3 -c "import torch; print('torch', torch.__version__)" | tee -a "$OUT/machine.txt"
@@ -27,14 +28,18 @@ python3 -c "import open3d" 2>/dev/null || export PYTHONPATH="$PWD/benchmarks/gpu
 
 case $stage in
 lerf)
-    # vqff-lerf needs no gsplat. Training is time-boxed so that the export fits in the same call.
+    # vqff-lerf needs no gsplat: its kernels build in the background meanwhile (on the CPU cores, mostly during
+    # training), for the next call on the same warm machine (a setup.sh that keeps the installed gsplat).
+    timeout 300 python3 benchmarks/gsplat_warmup.py >"$OUT/gsplat_warmup.log" 2>&1 &
+    # Training is time-boxed so that the export fits in the same call.
     timeout 330 python3 benchmarks/lerf_benchmark.py --preset gpu --device cuda \
         --iterations "${LERF_ITERS:-4000}" --time-budget-s "${LERF_BUDGET_S:-150}" \
         --scene-dir /tmp/lerf_scene --work-dir /tmp/lerf_runs --output "$OUT/lerf_gpu.json" 2>"$OUT/lerf_train.log"
     cfg=$(find /tmp/lerf_runs/gpu -name config.yml | sort | tail -1)
-    timeout 220 python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 \
+    timeout 220 python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 --render-frames 12 \
         --work-dir /tmp/export_lerf --output "$OUT/export_lerf_gpu.json" 2>"$OUT/export_lerf.log"
     tail -5 "$OUT/export_lerf.log"
+    wait
     ;;
 lerf-export)
     # Short of device time: a time-boxed vqff-lerf run on 24 frames, amortized renders only, then the export.
@@ -82,6 +87,23 @@ eval)
 tests)
     python3 benchmarks/gsplat_warmup.py
     timeout 400 python3 -m pytest -q -p no:cacheprovider tests -m gpu 2>&1 | tee "$OUT/gpu_tests.log" | tail -15
+    ;;
+finish)
+    # After `lerf` on the same warm machine (gsplat already built): semantic lifting, the gpu-marked tests, then the
+    # vqff-langsplat export again (superpixel threads). Logs go into one tar (the tool returns at most 8 files).
+    python3 benchmarks/gsplat_warmup.py
+    timeout 300 python3 benchmarks/lifting_benchmark.py --preset gpu --device cuda --quiet \
+        --output-dir /tmp/lifting 2>"$OUT/lifting.log" | tail -20
+    cp /tmp/lifting/lifting.json "$OUT/" 2>/dev/null
+    (cd /tmp/lifting && tar cf "$OUT/lifting_figures.tar" ./*.png)
+    timeout 120 python3 -m pytest -q -p no:cacheprovider tests -m gpu 2>&1 | tee "$OUT/gpu_tests.log" | tail -8
+    timeout 150 python3 benchmarks/langsplat_benchmark.py --preset gpu --device cuda --quiet --latent-dims 8 \
+        --skip-parity --iterations "${LANGSPLAT_ITERS:-3000}" --workdir /tmp/langsplat \
+        --output "$OUT/langsplat_train.json" 2>"$OUT/langsplat_train.log" | tail -12
+    cfg=$(find /tmp/langsplat -name config.yml | sort | tail -1)
+    [ -n "$cfg" ] && timeout 60 python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 \
+        --work-dir /tmp/export_langsplat --output "$OUT/export_langsplat_gpu.json" --quiet 2>"$OUT/export_langsplat.log"
+    (cd "$OUT" && tar cf logs.tar ./*.log && rm -f ./*.log)
     ;;
 *)
     echo "unknown stage $stage" >&2
