@@ -48,12 +48,15 @@ def prompt_vectors(data_dir: Path, dim: int) -> tuple[np.ndarray, np.ndarray, st
 
 @torch.no_grad()
 def render_relevancy(source, feature_set: str, positive: torch.Tensor, negatives: torch.Tensor, frames=None):
-    """Relevancy by rendering every frame (or ``frames`` of them) at every scale; returns (seconds, best scale)."""
+    """Relevancy by rendering every frame (or ``frames`` of them) at every scale.
+
+    Returns (seconds, highest pixel relevancy of each frame at each scale [F, M]); LERF picks the argmax scale.
+    """
     from vqff_ns.query.relevancy import relevancy
 
     info = source.sets[feature_set]
     model, device = source.model, source.device
-    best = []
+    per_scale = []
     sync(device)
     t = time.perf_counter()
     for i in range(source.num_frames if frames is None else frames):
@@ -61,10 +64,10 @@ def render_relevancy(source, feature_set: str, positive: torch.Tensor, negatives
         maps = model.render_feature_scales(camera, info.scales, feature=feature_set)  # [M, H, W, D]
         m = maps.shape[0]
         rel = relevancy(maps.reshape(-1, maps.shape[-1]), positive, negatives).reshape(m, -1)
-        best.append(rel.amax(dim=1).argmax())
-    best = torch.stack(best).cpu().numpy()
+        per_scale.append(rel.amax(dim=1))
+    per_scale = torch.stack(per_scale).cpu().numpy()
     sync(device)
-    return time.perf_counter() - t, best
+    return time.perf_counter() - t, per_scale
 
 
 def bench_run(load_config: Path, args) -> dict:
@@ -126,7 +129,11 @@ def bench_run(load_config: Path, args) -> dict:
         args.checkpoint(report)
     render_relevancy(source, name, pos_t, neg_t, frames=1)  # warm up (kernels, allocator)
     rendered = frames if args.render_frames is None else min(frames, args.render_frames)
-    render_s, render_best = render_relevancy(source, name, pos_t, neg_t, frames=rendered)
+    render_s, render_per_scale = render_relevancy(source, name, pos_t, neg_t, frames=rendered)
+    render_best = render_per_scale.argmax(axis=1)
+    vqff_best = result.best_scale[:rendered]
+    vqff_per_scale = result.max_relevancy_per_scale[:rendered]
+    rows = np.arange(rendered)
     # Rendering costs the same for every view, so with --render-frames the all-frames time is extrapolated.
     render_all_s = render_s * frames / rendered
     report["query"] = {
@@ -141,7 +148,15 @@ def bench_run(load_config: Path, args) -> dict:
         "render_ms_per_frame": 1e3 * render_s / rendered,
         "speedup": render_all_s / min(times),
         "speedup_with_masks": render_all_s / min(with_masks),
-        "same_best_scale_fraction": float(np.mean(render_best == result.best_scale[:rendered])),
+        # Agreement with the rendered field. With many close scales (vqff-lerf's 30) the argmax is fragile, so
+        # also: how far apart the chosen scales are, how much rendered relevancy the VQ-FF's choice gives up, and
+        # the correlation of the per-scale maxima (superpixel means on the VQ-FF side, single pixels on the other).
+        "same_best_scale_fraction": float(np.mean(render_best == vqff_best)),
+        "best_scale_index_mean_abs_diff": float(np.mean(np.abs(render_best - vqff_best))),
+        "rendered_relevancy_at_best_scale": float(render_per_scale[rows, render_best].mean()),
+        "rendered_relevancy_at_vqff_scale": float(render_per_scale[rows, vqff_best].mean()),
+        "per_scale_max_spread": float((render_per_scale.max(axis=1) - render_per_scale.min(axis=1)).mean()),
+        "per_scale_max_correlation": float(np.corrcoef(render_per_scale.ravel(), vqff_per_scale.ravel())[0, 1]),
     }
     del pipeline, source, engine
     if device.type == "cuda":
@@ -169,7 +184,7 @@ def markdown(reports: list[dict], device: str) -> str:
         lines.append(
             f"| {r['method']} | {q['vqff_ms_all_frames']:.2f} | {q['vqff_with_masks_ms_all_frames']:.2f} | "
             f"{q['render_ms_all_frames']:.0f} | {q['speedup']:.0f}x ({q['speedup_with_masks']:.0f}x with masks) | "
-            f"{q['same_best_scale_fraction']:.2f} |"
+            f"{q['same_best_scale_fraction']:.2f} (mean index gap {q['best_scale_index_mean_abs_diff']:.1f}) |"
         )
     return "\n".join(lines)
 
