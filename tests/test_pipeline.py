@@ -5,10 +5,11 @@ scene's precomputed ground-truth features (tiny-CLIP text embeddings of the inst
 export of every training view, then a text prompt through the exported file, scored against the ground-truth
 instance masks and against the same query made by rendering every view from the field.
 
-vqff-langsplat starts from the scene's seed points and converges in a few hundred CPU iterations, so its masks are held to a
-ground-truth IoU floor. vqff-lerf's nerfacto does not converge in the few hundred CPU iterations CI can afford
-(RGB PSNR ~19 dB at 400 iterations; it needs GPU-scale training), so its test checks that the VQ-FF answers as
-its field does, not that the field is good.
+Both are held to a ground-truth IoU floor. vqff-langsplat starts from the scene's seed points and converges in a few
+hundred CPU iterations. vqff-lerf trains with ``SYNTHETIC_ROOM_LERF`` (no scene contraction, short proposal
+annealing) for 600 iterations, the demo's default: its relevancy of the cat crosses the 0.85 threshold between 300
+and 400 iterations, so fewer iterations give empty masks (IoU 0); at 600 the dev VM measured 0.65, far above the
+floor.
 """
 
 from __future__ import annotations
@@ -20,12 +21,14 @@ import pytest
 import torch
 import tyro
 
+from vqff_ns.data.precomputed import load_image
 from vqff_ns.scripts.vqff import Commands, run
 from vqff_ns.vqff import VQFeatureField
 
 PROMPT = "cat"
-ITERATIONS = {"langsplat": 300, "lerf": 150}
-LANGSPLAT_IOU_FLOOR = 0.6  # measured 0.80 at 300 iterations (docs/benchmarks.md, "Demo")
+ITERATIONS = {"langsplat": 300, "lerf": 600}
+# Measured on the 2-core dev VM, one thread, this module's settings (docs/benchmarks.md, "The whole pipeline on CPU").
+IOU_FLOOR = {"langsplat": 0.6, "lerf": 0.35}  # measured 0.80 (300 iterations) and 0.65 (600)
 
 
 def cli(*args) -> int:
@@ -77,15 +80,19 @@ def test_query_of_the_export(demo_run):
     assert report["frames_scored"] >= 5
     # The VQ-FF keeps what the field renders: decoded maps vs the field's own maps of the same views.
     assert report["mean_cosine_decoded"] > 0.85, report
-    if field == "langsplat":
-        assert report["mean_iou_vqff"] > LANGSPLAT_IOU_FLOOR, report
-        # Its masks are the field's masks (rendering every view at every scale), within a few boundary pixels.
-        assert report["mean_iou_vqff_vs_field"] > 0.7, report
-        assert report["mean_iou_vqff"] > report["mean_iou_without_vqff"] - 0.1, report
+    assert report["mean_iou_vqff"] > IOU_FLOOR[field], report
+    # Its masks are the field's masks (rendering every view at every scale), within boundary pixels.
+    assert report["mean_iou_vqff_vs_field"] > {"langsplat": 0.7, "lerf": 0.5}[field], report
+    assert report["mean_iou_vqff"] > report["mean_iou_without_vqff"] - 0.1, report
     # ... and come without rendering: all frames at once, far faster than rendering every view.
     assert report["render_query_ms"] > 10 * report["query_ms"], report
     summary = json.loads((out / "query" / "summary.json").read_text())
     assert len(summary["frames"]) == report["frames"]
+    # The contact sheet: 3 overlays above their masks, each pixel 4x.
+    sheet = load_image(out / "masks.png")
+    assert sheet.shape == (2 * 36 * 4, 3 * 48 * 4, 3)
+    first_mask = load_image(out / "query" / f"{summary['frames'][0]['name']}.png")[:, :, 0]
+    assert np.array_equal(sheet[36 * 4 :: 4, : 48 * 4 : 4, 0], first_mask)
 
 
 def test_cli_query_by_prompt_on_the_export(demo_run, tmp_path):

@@ -366,9 +366,10 @@ class Demo:
     """Where the scene, the training run, the .vqff file and the query outputs go."""
     prompt: str | None = None
     """Object to find (default: the scene's first object, 'cat')."""
-    field: Literal["langsplat", "lerf", "none"] = "langsplat"
-    """Field to train: vqff-langsplat (converges in minutes on a CPU), vqff-lerf (nerfacto needs GPU-scale training
-    to isolate objects), or none (quantize the ground-truth features: the core engine alone)."""
+    field: Literal["lerf", "langsplat", "none"] = "lerf"
+    """Field to train: vqff-lerf (CLIP pyramid on nerfacto, the main pipeline; about 2 minutes for 600 iterations on
+    2 cores), vqff-langsplat (splats from the seed points: sharper masks in fewer iterations), or none (quantize the
+    ground-truth features: the core engine alone)."""
     iterations: int | None = None
     """Training iterations (default: 400 for langsplat, 600 for lerf)."""
     num_frames: int = 24
@@ -415,6 +416,8 @@ class Demo:
             table.add_row(key, f"{seconds:.1f}")
         CONSOLE.print(table)
         CONSOLE.print(f"masks and overlays in {report['query_dir']}")
+        if report.get("contact_sheet"):
+            CONSOLE.print(f"three of them, overlays above masks: {report['contact_sheet']}")
 
 
 def info_dict(vqff) -> dict:

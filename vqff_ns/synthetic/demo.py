@@ -62,11 +62,31 @@ def _field_relevancy(source, vqff, positive, negatives, threshold: float):
     return seconds, masks, cosines
 
 
+def write_contact_sheet(
+    query_dir: Path, frame_names: list[str], target: Path, count: int = 3, scale: int = 4
+) -> Path | None:
+    """``count`` frames evenly spread over the query's frames, their heat-map overlays above their masks, each
+    pixel enlarged ``scale`` times (nearest): one PNG to look at instead of a folder. None when nothing was written."""
+    from vqff_ns.data.precomputed import load_image
+    from vqff_ns.query.io import png_bytes
+    from vqff_ns.vqff import write_atomic
+
+    if not frame_names:
+        return None
+    picks = [frame_names[int(round(k))] for k in np.linspace(0, len(frame_names) - 1, min(count, len(frame_names)))]
+    overlays = [load_image(query_dir / "overlays" / f"{name}.png") for name in picks]
+    masks = [load_image(query_dir / f"{name}.png") for name in picks]
+    sheet = np.concatenate([np.concatenate(overlays, axis=1), np.concatenate(masks, axis=1)], axis=0)
+    sheet = np.kron(sheet, np.ones((scale, scale, 1), dtype=np.uint8))
+    write_atomic(target, png_bytes(sheet))
+    return target
+
+
 def run_demo(
     output_dir: Path,
     prompt: str | None = None,
-    field: Literal["lerf", "langsplat", "none"] = "langsplat",
-    iterations: int = 400,
+    field: Literal["lerf", "langsplat", "none"] = "lerf",
+    iterations: int = 600,
     num_frames: int = 24,
     image_size: tuple[int, int] = (72, 96),
     num_scales: int = 4,
@@ -177,6 +197,7 @@ def run_demo(
     negatives = engine.embed(["object", "things", "stuff", "texture"])
     result = engine.query(positive, negatives, threshold=threshold)
     query_dir = write_query_outputs(result, vqff, output_dir / "query")
+    sheet = write_contact_sheet(query_dir, result.frame_names, output_dir / "masks.png")
     score = score_masks(result, scene_dir, prompt)
 
     # The same query without the VQ-FF: on the rendered field (trained runs) or the uncompressed maps (none).
@@ -228,6 +249,7 @@ def run_demo(
         "timings_s": timings,
         "vqff": str(vqff_path),
         "query_dir": str(query_dir),
+        "contact_sheet": None if sheet is None else str(sheet),
     }
     write_atomic(output_dir / "report.json", json.dumps(report, indent=2).encode())
     return report

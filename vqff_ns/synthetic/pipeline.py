@@ -49,7 +49,7 @@ SYNTHETIC_ROOM_LERF: dict[str, Any] = dict(disable_scene_contraction=True, propo
 is bounded, so the hash grids cover nerfstudio's [-1, 1] scene box instead of a contracted unbounded space, and the
 proposal weights anneal over 100 iterations instead of 1000. Measured on the 2-core dev VM (``ns-vqff demo`` scene,
 prompt ``cat``, threshold 0.85): VQ-FF IoU 0.02 -> 0.53 at 400 iterations and 0.57 at 700 (0 at 150 and 300: the
-relevancy crosses the threshold between 300 and 400 iterations)."""
+relevancy crosses the threshold between 300 and 400 iterations), so the demo and its test train 600."""
 
 ENCODER_SPEC_FILE = "encoder_spec.json"
 """Where :func:`write_text_scene` records the spec of the encoder that made the scene's features."""
