@@ -25,6 +25,23 @@ python3 -c "import torch; print('torch', torch.__version__)" | tee -a "$OUT/mach
 # nerfstudio reads seed point clouds with open3d, which the GPU machine lacks: a reader of our PLY files stands in.
 python3 -c "import open3d" 2>/dev/null || export PYTHONPATH="$PWD/benchmarks/gpu_shims${PYTHONPATH:+:$PYTHONPATH}"
 
+# Steps that several stages run; the arguments are the steps' timeouts in seconds.
+langsplat_train_export() {
+    timeout "$1" python3 benchmarks/langsplat_benchmark.py --preset gpu --device cuda --quiet --latent-dims 8 \
+        --skip-parity --iterations "${LANGSPLAT_ITERS:-3000}" --workdir /tmp/langsplat \
+        --output "$OUT/langsplat_train.json" 2>"$OUT/langsplat_train.log" | tail -12
+    local cfg
+    cfg=$(find /tmp/langsplat -name config.yml | sort | tail -1)
+    [ -n "$cfg" ] && timeout "$2" python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 \
+        --work-dir /tmp/export_langsplat --output "$OUT/export_langsplat_gpu.json" --quiet 2>"$OUT/export_langsplat.log"
+    tail -5 "$OUT/export_langsplat.log"
+}
+run_lifting() {
+    timeout "$1" python3 benchmarks/lifting_benchmark.py --preset gpu --device cuda --quiet \
+        --output-dir /tmp/lifting 2>"$OUT/lifting.log" | tail -20
+    cp /tmp/lifting/lifting.json "$OUT/" 2>/dev/null
+    (cd /tmp/lifting && tar cf "$OUT/lifting_figures.tar" ./*.png)
+}
 
 case $stage in
 lerf)
@@ -55,24 +72,12 @@ langsplat)
     # setup.sh reinstalls gsplat on every call, so its sources are newer than last call's objects and ninja rebuilds
     # them (~170 s) on the first rasterization: do that before anything is timed.
     python3 benchmarks/gsplat_warmup.py
-    timeout 300 python3 benchmarks/langsplat_benchmark.py --preset gpu --device cuda --quiet --latent-dims 8 \
-        --skip-parity --iterations "${LANGSPLAT_ITERS:-3000}" --workdir /tmp/langsplat \
-        --output "$OUT/langsplat_train.json" 2>"$OUT/langsplat_train.log" | tail -12
-    cfg=$(find /tmp/langsplat -name config.yml | sort | tail -1)
-    timeout 120 python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 \
-        --work-dir /tmp/export_langsplat --output "$OUT/export_langsplat_gpu.json" --quiet 2>"$OUT/export_langsplat.log"
-    tail -5 "$OUT/export_langsplat.log"
-    timeout 300 python3 benchmarks/lifting_benchmark.py --preset gpu --device cuda --quiet \
-        --output-dir /tmp/lifting 2>"$OUT/lifting.log" | tail -20
-    cp /tmp/lifting/lifting.json "$OUT/" 2>/dev/null
-    (cd /tmp/lifting && tar cf "$OUT/lifting_figures.tar" ./*.png)
+    langsplat_train_export 300 120
+    run_lifting 300
     ;;
 lifting)
     python3 benchmarks/gsplat_warmup.py
-    timeout 400 python3 benchmarks/lifting_benchmark.py --preset gpu --device cuda --quiet \
-        --output-dir /tmp/lifting 2>"$OUT/lifting.log" | tail -20
-    cp /tmp/lifting/lifting.json "$OUT/" 2>/dev/null
-    (cd /tmp/lifting && tar cf "$OUT/lifting_figures.tar" ./*.png)
+    run_lifting 400
     ;;
 eval)
     timeout 60 python3 -m pytest -q -p no:cacheprovider tests/test_eval.py -m "not slow" 2>&1 | tail -3
@@ -92,17 +97,9 @@ finish)
     # After `lerf` on the same warm machine (gsplat already built): semantic lifting, the gpu-marked tests, then the
     # vqff-langsplat export again (superpixel threads). Logs go into one tar (the tool returns at most 8 files).
     python3 benchmarks/gsplat_warmup.py
-    timeout 300 python3 benchmarks/lifting_benchmark.py --preset gpu --device cuda --quiet \
-        --output-dir /tmp/lifting 2>"$OUT/lifting.log" | tail -20
-    cp /tmp/lifting/lifting.json "$OUT/" 2>/dev/null
-    (cd /tmp/lifting && tar cf "$OUT/lifting_figures.tar" ./*.png)
+    run_lifting 300
     timeout 120 python3 -m pytest -q -p no:cacheprovider tests -m gpu 2>&1 | tee "$OUT/gpu_tests.log" | tail -8
-    timeout 150 python3 benchmarks/langsplat_benchmark.py --preset gpu --device cuda --quiet --latent-dims 8 \
-        --skip-parity --iterations "${LANGSPLAT_ITERS:-3000}" --workdir /tmp/langsplat \
-        --output "$OUT/langsplat_train.json" 2>"$OUT/langsplat_train.log" | tail -12
-    cfg=$(find /tmp/langsplat -name config.yml | sort | tail -1)
-    [ -n "$cfg" ] && timeout 60 python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 \
-        --work-dir /tmp/export_langsplat --output "$OUT/export_langsplat_gpu.json" --quiet 2>"$OUT/export_langsplat.log"
+    langsplat_train_export 150 60
     (cd "$OUT" && tar cf logs.tar ./*.log && rm -f ./*.log)
     ;;
 *)
