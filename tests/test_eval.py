@@ -552,6 +552,34 @@ def test_precomputed_eval_with_synthetic_and_lerf_ground_truth_agree(quantized_s
     assert "paper" in (tmp_path / "b" / "report.md").read_text().lower()
 
 
+def test_eval_source_gives_superpixel_images_ahead_and_requantizes_the_same_file(quantized_scene, tmp_path):
+    """ns-vqff eval re-quantizes (codebook-size sweep, keyframes) through its source, whose images go to the
+    quantizer's superpixel threads: the file equals the one made inline from the same maps."""
+    from vqff_ns.eval.sources import precomputed_source
+    from vqff_ns.quantize.quantizer import QuantizerConfig, quantize_frames
+    from vqff_ns.quantize.superpixels import SuperpixelConfig
+
+    path, scene_dir, _ = quantized_scene
+    vqff = VQFeatureField.load(path)
+    source = precomputed_source(vqff, scene_dir / "features", None, None)
+    image, size = source.superpixel_input(0)
+    assert image.shape == (*vqff.image_size, 3) and size == vqff.image_size
+    source.drop_superpixel_inputs()
+    again = tmp_path / "again.vqff"
+    quantize_frames(
+        source,
+        source.num_frames,
+        source.sets,
+        QuantizerConfig(superpixels=SuperpixelConfig(128), batch_size=6),
+        again,
+        metadata={"images_dir": str(scene_dir / "images")},
+        progress=False,
+        superpixel_workers=2,
+    )
+    assert again.read_bytes() == path.read_bytes()
+    assert source.calls == source.num_frames and source.seconds > 0
+
+
 def test_eval_input_errors(quantized_scene, tmp_path):
     from vqff_ns.eval.run import run_eval
 

@@ -135,7 +135,8 @@ def test_superpixels_ahead_on_threads_give_the_same_file(synthetic_dir, tmp_path
 
     # A source that guesses the feature-map size wrong still gives the same file (recomputed at the right size).
     wrong_path = tmp_path / "wrong.vqff"
-    quantize_frames(Recording((7, 9)), len(source), info, CONFIG, wrong_path, progress=False, superpixel_workers=2)
+    with pytest.warns(UserWarning, match=r"superpixels computed ahead are \(7, 9\).*recomputing"):
+        quantize_frames(Recording((7, 9)), len(source), info, CONFIG, wrong_path, progress=False, superpixel_workers=2)
     assert wrong_path.read_bytes() == inline_path.read_bytes()
     with pytest.raises(ValueError, match="superpixel_workers must be >= 1"):
         quantize_frames(source, len(source), info, CONFIG, tmp_path / "x.vqff", progress=False, superpixel_workers=0)

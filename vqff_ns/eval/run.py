@@ -177,7 +177,7 @@ def _setup_localization(
             kf = keyframe_source(pipeline, vqff, config.load_config, lerf, loc.downscale, set_name, config.output_dir)
             annotated = sorted(lerf.boxes)
             kvqff = quantize_frames(
-                kf.frame,
+                kf,
                 kf.num_frames,
                 kf.sets,
                 qconfig,
@@ -279,7 +279,7 @@ def _make_synthetic(config: EvalConfig, device: str, progress: bool):
         torch.cuda.synchronize(device)
     t = time.perf_counter()
     vqff = quantize_frames(
-        source.frame,
+        source,
         scene.num_frames,
         source.sets,
         qconfig,
@@ -361,7 +361,7 @@ def run_eval(config: EvalConfig, progress: bool = True, command: str | None = No
     for alpha in config.alpha_sweep:
         path = out / "sweep" / f"alpha_{alpha:g}.vqff"
         sweep[alpha] = quantize_frames(
-            source.frame,
+            source,
             n,
             {s: source.sets[s] for s in sets},
             dataclasses.replace(qconfig, alpha=alpha, codebook_size=None),

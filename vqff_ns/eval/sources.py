@@ -43,6 +43,10 @@ class EvalSource:
     """Frames loaded so far."""
     extra: dict[str, Any] = field(default_factory=dict)
     """Source-specific handles (the synthetic scene, the pipeline)."""
+    ahead: Any = None
+    """What ``load`` reads from, when it offers superpixel images ahead of the maps (``superpixel_input``, see
+    :data:`vqff_ns.quantize.quantizer.FrameSource`): then re-quantizing from this source computes superpixels on the
+    quantizer's threads, as ``ns-vqff export`` and ``quantize`` do."""
 
     @property
     def num_frames(self) -> int:
@@ -54,6 +58,24 @@ class EvalSource:
         self.seconds += time.perf_counter() - t
         self.calls += 1
         return out
+
+    def __call__(self, i: int) -> FrameInput:
+        """Frame i (the quantizer's ``FrameSource``)."""
+        return self.frame(i)
+
+    def superpixel_input(self, i: int) -> tuple[np.ndarray, tuple[int, int]] | None:
+        offer = getattr(self.ahead, "superpixel_input", None)
+        if offer is None:
+            return None
+        t = time.perf_counter()
+        given = offer(i)
+        self.seconds += time.perf_counter() - t
+        return given
+
+    def drop_superpixel_inputs(self) -> None:
+        drop = getattr(self.ahead, "drop_superpixel_inputs", None)
+        if drop is not None:
+            drop()
 
 
 def synthetic_source(scene, feature_device: str = "cpu", set_name: str = "clip") -> EvalSource:
@@ -115,6 +137,7 @@ def precomputed_source(vqff, features_dir: Path, images_dir: Path | None, set_na
         frame_names=source.frame_names,
         sets={name: FeatureSetInfo(scales=list(fs.scales), encoder=fs.encoder)},
         load=source.frame,
+        ahead=source,
     )
 
 
@@ -185,6 +208,7 @@ def rendered_source(vqff, load_config: Path, output_dir: Path) -> tuple[EvalSour
             sets=field_source.sets,
             load=field_source,
             extra={"field_source": field_source},
+            ahead=field_source,
         ),
         pipeline,
     )
@@ -224,4 +248,5 @@ def keyframe_source(pipeline, vqff, load_config: Path, lerf, downscale: float, s
         frame_names=field_source.frame_names,
         sets=field_source.sets,
         load=field_source,
+        ahead=field_source,
     )

@@ -20,6 +20,7 @@ import json
 import os
 import shutil
 import time
+import warnings
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
@@ -192,6 +193,12 @@ def local_stage(
     else:
         labels, segments = partition.result()
         if tuple(labels.shape) != tuple(size):  # the source guessed the feature-map size wrong: redo it here
+            warnings.warn(
+                f"frame {frame.name}: the superpixels computed ahead are {tuple(labels.shape)} but its feature maps are "
+                f"{tuple(size)}; recomputing them in the main thread (the source's superpixel_input() should give the "
+                "feature-map size; the file is unaffected, only slower)",
+                stacklevel=2,
+            )
             labels, segments = frame_partition(frame.image, size, config)
     t_sp = time.perf_counter() - t
     t = time.perf_counter()
