@@ -336,6 +336,31 @@ def test_render_feature_scales_equals_naive_per_scale_rendering():
     assert model.render_feature_sets(camera, {"dino": []})[1] is None
 
 
+@pytest.mark.parametrize("predict_normals", [False, True])
+def test_eval_outputs_are_nerfactos_without_a_second_density_pass(predict_normals, monkeypatch):
+    """Outside training vqff-lerf renders nerfacto's outputs itself (nerfacto keeps no samples in eval), so the
+    language field reuses nerfacto's samples: every nerfacto output must stay the same, and density runs once."""
+    from nerfstudio.models.nerfacto import NerfactoModel
+
+    model = tiny_model(predict_normals=predict_normals)
+    model.eval()
+    bundle = model.collider(make_camera().generate_rays(camera_indices=0, keep_shape=False)[:64])
+    with torch.no_grad():
+        expected = NerfactoModel.get_outputs(model, bundle)
+        calls = []
+        density = model.field.get_density
+        monkeypatch.setattr(model.field, "get_density", lambda *a, **k: calls.append(1) or density(*a, **k))
+        outputs = model.get_outputs(bundle)
+    assert len(calls) == 1  # nerfacto's field pass only (before: a second one for the language field)
+    assert set(expected) <= set(outputs) and {"clip", "dino"} <= set(outputs)
+    for key, value in expected.items():
+        torch.testing.assert_close(outputs[key], value, msg=key)
+    # The language maps are those of the export path at the eval scale.
+    model.config.eval_num_rays_per_chunk = 1 << 12
+    full = model.get_outputs_for_camera(make_camera())
+    torch.testing.assert_close(full["clip"], model.render_feature_scales(make_camera(), [0.75])[0])
+
+
 @pytest.mark.gpu
 @pytest.mark.parametrize("precision", ["float16", "bfloat16"])
 def test_autocast_heads_match_float32_heads_on_cuda(precision):

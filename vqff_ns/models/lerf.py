@@ -234,12 +234,12 @@ class VQFFLerfModel(NerfactoModel):
         return param_groups
 
     def get_outputs(self, ray_bundle: RayBundle) -> dict[str, Tensor | list]:
-        outputs = super().get_outputs(ray_bundle)
         if self.training:
-            # nerfacto returns its final samples and weights in training; no second density pass.
+            outputs = super().get_outputs(ray_bundle)
+            # nerfacto returns its final samples and weights in training; the language field reuses them.
             ray_samples, weights = outputs["ray_samples_list"][-1], outputs["weights_list"][-1]
-        else:
-            ray_samples, weights = self._sample_density(ray_bundle)
+        else:  # eval and viewer: nerfacto's outputs without a second density pass for the language field
+            outputs, ray_samples, weights = self._nerfacto_eval_outputs(ray_bundle)
         samples = self._language_samples(ray_samples, weights)
         features = self.language_field.encode(samples.positions)
         if self.training:
@@ -388,11 +388,8 @@ class VQFFLerfModel(NerfactoModel):
                 if image is None:
                     ray_samples, weights = self._sample_density(rays)
                 else:
-                    # nerfacto's eval render, keeping its samples and weights for the language field.
-                    ray_samples, _, _ = self.proposal_sampler(rays, density_fns=self.density_fns)
-                    field_outputs = self.field.forward(ray_samples, compute_normals=self.config.predict_normals)
-                    weights = ray_samples.get_weights(field_outputs[FieldHeadNames.DENSITY])
-                    image[start:end] = self.renderer_rgb(rgb=field_outputs[FieldHeadNames.RGB], weights=weights)
+                    nerfacto, ray_samples, weights = self._nerfacto_eval_outputs(rays)
+                    image[start:end] = nerfacto["rgb"]
                 samples = self._language_samples(ray_samples, weights)
                 features = self.language_field.encode(samples.positions)
                 with self._heads_autocast():
@@ -440,6 +437,29 @@ class VQFFLerfModel(NerfactoModel):
         if camera.shape != (1,):
             raise ValueError(f"render one camera at a time (cameras[i : i + 1]), got a batch of shape {camera.shape}")
         return camera
+
+    def _nerfacto_eval_outputs(
+        self, ray_bundle: RayBundle
+    ) -> tuple[dict[str, Tensor], RaySamples, Float[Tensor, "R S 1"]]:
+        """``NerfactoModel.get_outputs`` outside training (the same outputs; a test compares them), plus the final
+        samples and weights, which nerfacto keeps only in training and the language field needs."""
+        ray_samples, weights_list, ray_samples_list = self.proposal_sampler(ray_bundle, density_fns=self.density_fns)
+        field_outputs = self.field.forward(ray_samples, compute_normals=self.config.predict_normals)
+        weights = ray_samples.get_weights(field_outputs[FieldHeadNames.DENSITY])
+        outputs = {
+            "rgb": self.renderer_rgb(rgb=field_outputs[FieldHeadNames.RGB], weights=weights),
+            "accumulation": self.renderer_accumulation(weights=weights),
+            "depth": self.renderer_depth(weights=weights, ray_samples=ray_samples),
+            "expected_depth": self.renderer_expected_depth(weights=weights, ray_samples=ray_samples),
+        }
+        if self.config.predict_normals:
+            normals = self.renderer_normals(normals=field_outputs[FieldHeadNames.NORMALS], weights=weights)
+            pred_normals = self.renderer_normals(field_outputs[FieldHeadNames.PRED_NORMALS], weights=weights)
+            outputs["normals"] = self.normals_shader(normals)
+            outputs["pred_normals"] = self.normals_shader(pred_normals)
+        for i in range(self.config.num_proposal_iterations):
+            outputs[f"prop_depth_{i}"] = self.renderer_depth(weights=weights_list[i], ray_samples=ray_samples_list[i])
+        return outputs, ray_samples, weights
 
     def _sample_density(self, ray_bundle: RayBundle) -> tuple[RaySamples, Float[Tensor, "R S 1"]]:
         """nerfacto's final samples and their weights, without the colour head."""
