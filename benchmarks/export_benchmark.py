@@ -22,6 +22,7 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -70,7 +71,9 @@ def render_relevancy(source, feature_set: str, positive: torch.Tensor, negatives
     return time.perf_counter() - t, per_scale
 
 
-def bench_run(load_config: Path, args) -> dict:
+def bench_run(load_config: Path, args, on_export: Callable[[dict], None] | None = None) -> dict:
+    """Export and query figures of one run; ``on_export(report)`` gets the export's figures before the (slower)
+    query comparison runs, so that they survive a comparison that runs out of time."""
     from vqff_ns.export.exporter import ExportConfig, FieldFrameSource, export_pipeline, load_pipeline
     from vqff_ns.quantize.quantizer import QuantizerConfig
     from vqff_ns.query.masks import QueryEngine, masks_for_frames
@@ -125,8 +128,8 @@ def bench_run(load_config: Path, args) -> dict:
         with_masks.append(times[-1] + time.perf_counter() - t)
     pos_t = torch.as_tensor(positive, device=device)
     neg_t = torch.as_tensor(negatives, device=device)
-    if args.checkpoint is not None:  # the export's figures survive a query comparison that runs out of time
-        args.checkpoint(report)
+    if on_export is not None:
+        on_export(report)
     render_relevancy(source, name, pos_t, neg_t, frames=1)  # warm up (kernels, allocator)
     rendered = frames if args.render_frames is None else min(frames, args.render_frames)
     render_s, render_per_scale = render_relevancy(source, name, pos_t, neg_t, frames=rendered)
@@ -215,9 +218,8 @@ def main() -> None:
             args.output.parent.mkdir(parents=True, exist_ok=True)
             args.output.write_text(json.dumps({"device": device, "torch": torch.__version__, "runs": runs}, indent=2))
 
-    args.checkpoint = write
     for c in args.load_config:
-        reports.append(bench_run(Path(c), args))
+        reports.append(bench_run(Path(c), args, on_export=write))
         write()
     print(markdown(reports, device))
     sys.stdout.flush()
