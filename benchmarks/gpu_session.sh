@@ -12,6 +12,10 @@
 #   bash benchmarks/gpu_session.sh lifting     # semantic lifting alone (splatfacto, naive vs semantic figures)
 #   bash benchmarks/gpu_session.sh eval        # ns-vqff eval tables
 #   bash benchmarks/gpu_session.sh tests       # the gpu-marked tests
+#   bash benchmarks/gpu_session.sh lossless    # issue 18: the lossless ablation at LERF's size (paper, lossless and
+#                                              # 1/2-resolution rows; ROWS="all" or indices), then the gpu tests
+#   bash benchmarks/gpu_session.sh grounding   # issue 16 item 4: vqff-lerf (default preset, DINO on) through the
+#                                              # world-CLIP pyramid at LERF's sizes, exported at 30 scales, queried
 #   bash benchmarks/gpu_session.sh finish      # right after lerf: lifting, gpu tests, vqff-langsplat export again
 #
 # Each step has its own timeout so that a stage ends (and its results come back) inside the call's limit. Results
@@ -20,7 +24,7 @@ set -uo pipefail
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-bench_out}
 mkdir -p "$OUT"
-stage=${1:?usage: gpu_session.sh lerf|lerf-export|lerf-profile|langsplat|lifting|eval|tests|finish}
+stage=${1:?usage: gpu_session.sh lerf|lerf-export|lerf-profile|langsplat|lifting|eval|tests|lossless|grounding|finish}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/machine.txt"
 lscpu | grep -m1 'Model name' | tee -a "$OUT/machine.txt"
 python3 -c "import torch; print('torch', torch.__version__)" | tee -a "$OUT/machine.txt"
@@ -110,6 +114,18 @@ eval)
 tests)
     python3 benchmarks/gsplat_warmup.py
     timeout 400 python3 -m pytest -q -p no:cacheprovider tests -m gpu 2>&1 | tee "$OUT/gpu_tests.log" | tail -15
+    ;;
+lossless)
+    timeout "${LOSSLESS_TIMEOUT_S:-420}" python3 benchmarks/lossless_benchmark.py --preset gpu --device cuda --quiet \
+        --rows ${ROWS:-0 7 9} --workdir /tmp/lossless --output "$OUT/lossless_gpu.json" 2>"$OUT/lossless.log" | tail -40
+    timeout 100 python3 -m pytest -q -p no:cacheprovider tests -m gpu -k "not rasterize and not langsplat" 2>&1 \
+        | tee "$OUT/gpu_tests.log" | tail -5
+    ;;
+grounding)
+    timeout "${GROUNDING_TIMEOUT_S:-540}" python3 benchmarks/grounding_benchmark.py --device cuda --lerf-variant default \
+        --dino --rays 4096 --threads 16 --iterations "${GROUNDING_ITERS:-1500}" --frames 60 --height 240 --width 320 \
+        --tile-sizes 7 --tile-min 0.05 --export-scales 30 --superpixels 1024 --work-dir /tmp/grounding \
+        --output "$OUT/grounding_gpu.json" 2>"$OUT/grounding.log" | tail -20
     ;;
 finish)
     # After `lerf` on the same warm machine (gsplat already built): semantic lifting, the gpu-marked tests, then the

@@ -5,6 +5,11 @@ prompts' relevancy. No ground-truth feature is used in training.
 
     python benchmarks/grounding_benchmark.py --output grounding.json [--iterations 600] [--threads 1]
     python benchmarks/grounding_benchmark.py --field langsplat --output grounding_langsplat.json [--iterations 600]
+    # LERF's sizes on a GPU (issue 16, item 4): vqff-lerf as ns-train runs it, DINO on, 7 tile sizes from 0.05,
+    # 30 exported scales, 240x320 images exported at 1/2 (120x160 maps)
+    python benchmarks/grounding_benchmark.py --device cuda --lerf-variant default --dino --rays 4096 --threads 16 \
+        --iterations 1500 --frames 60 --height 240 --width 320 --tile-sizes 7 --tile-min 0.05 --export-scales 30 \
+        --superpixels 1024 --output grounding_gpu.json
 
 Prints a table and writes the report of :func:`vqff_ns.synthetic.grounding.run_grounding` (plus the machine) as JSON.
 """
@@ -33,6 +38,7 @@ def machine() -> dict:
         "cpu_count": os.cpu_count(),
         "load_average_at_start": list(load) if load else None,
         "torch": torch.__version__,
+        "gpu": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
     }
 
 
@@ -81,6 +87,14 @@ def main() -> None:
     parser.add_argument(
         "--segments", type=int, nargs=3, default=(128, 32, 8), help="vqff-langsplat: region teacher SLIC segments"
     )
+    parser.add_argument("--downscale", type=float, default=2.0, help="export at 1/downscale of the images")
+    parser.add_argument("--superpixels", type=int, default=512, help="superpixels per exported frame")
+    parser.add_argument("--rays", type=int, default=512, help="rays per training batch")
+    parser.add_argument(
+        "--lerf-variant", choices=("tiny", "default"), default="tiny", help="vqff-lerf preset ('default': ns-train's)"
+    )
+    parser.add_argument("--dino", action="store_true", help="vqff-lerf: train the DINO head (random-init ViT-S/8)")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda: training, export and queries")
     args = parser.parse_args()
 
     from vqff_ns.synthetic.grounding import DEFAULT_PROMPTS, GroundingConfig, room_scene, run_grounding
@@ -98,6 +112,11 @@ def main() -> None:
         num_gaussians=args.gaussians,
         region_segments=tuple(args.segments),
         seed_points_stride=args.seed_points_stride,
+        downscale=args.downscale,
+        n_superpixels=args.superpixels,
+        rays=args.rays,
+        lerf_variant=args.lerf_variant,
+        use_dino=args.dino,
     )
     info = machine()
     t = time.perf_counter()
@@ -105,7 +124,7 @@ def main() -> None:
         prompts = dict(DEFAULT_PROMPTS)
         if args.all_objects:
             prompts.update({name: name for name in room_scene(config).object_names})
-        report = run_grounding(args.work_dir or Path(tmp), config, prompts=prompts)
+        report = run_grounding(args.work_dir or Path(tmp), config, prompts=prompts, device=args.device)
     report["wall_s"] = time.perf_counter() - t
     report["machine"] = {**info, "load_average_at_end": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
     print_table(report)

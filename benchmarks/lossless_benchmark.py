@@ -8,8 +8,8 @@ Rows: the paper preset and each idea (``ROWS``). Columns, per scene: mask IoU vs
 (every other instance) and with generic negatives (4 fixed random unit vectors standing in for LERF's canonical
 phrases), for the VQ-FF and for the same query on the uncompressed maps (their masks nearest-upsampled to the
 image), the gap (VQ-FF - uncompressed, scene negatives), fidelity (mean cosine of decoded vs original maps over the
-label map's pixels, frames at stride N/20), MB/frame at 30 scales (codebook and tables scaled from the scene's M to
-30; label maps and counts as they are) and quantize s/frame (superpixels + local + global + write; the scene's
+label map's pixels, frames at stride N/20), stored MB/frame at 30 scales x 512-d (codebook and tables scaled from
+the scene's M to 30 and the codebook from its dim to 512; deflated label maps and counts as they are) and quantize s/frame (superpixels + local + global + write; the scene's
 generation is not counted). IoUs are over (object, frame where the object covers >= 20 feature pixels), at the
 image's resolution.
 
@@ -213,9 +213,11 @@ def vqff_ious(vqff, scene: Scene, device: str) -> dict[str, float]:
 
 
 def megabytes_at_30_scales(vqff) -> float:
+    """Stored MB/frame projected to LERF's 30 scales x 512-d: codebook bytes scaled by 512 / dim, codebook and tables
+    by 30 / M; label maps (deflated, as stored) and counts as they are."""
     mem = vqff.memory_report()
     fs = mem["feature_sets"]["clip"]
-    per_scale = (fs["codebook_bytes"] + fs["table_bytes"]) / fs["num_scales"]
+    per_scale = (fs["codebook_bytes"] * 512 / fs["dim"] + fs["table_bytes"]) / fs["num_scales"]
     return (mem["label_bytes"] + mem["count_bytes"] + 30 * per_scale) / vqff.num_frames / 1e6
 
 
@@ -288,8 +290,8 @@ def markdown(report: dict) -> str:
             "",
             f"Uncompressed maps: IoU {base['scene']:.3f} (scene negatives), {base['generic']:.3f} (generic).",
             "",
-            "| row | IoU scene neg. | IoU generic neg. | gap vs uncompressed (scene neg.) | fidelity | MB/frame "
-            "(30 scales) | quantize s/frame | time vs paper |",
+            "| row | IoU scene neg. | IoU generic neg. | gap vs uncompressed (scene neg.) | fidelity | stored MB/frame "
+            "(30 scales x 512-d) | quantize s/frame | time vs paper |",
             "| --- | --- | --- | --- | --- | --- | --- | --- |",
         ]
         paper_time = scene["rows"][0]["quantize_s_per_frame"]

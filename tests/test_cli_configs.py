@@ -130,3 +130,68 @@ def test_help_lists_each_flag_once(command, capsys):
         assert text.count(flag + " ") + text.count(flag + ",") >= 1, flag
     assert text.count("--backend ") == 1  # the distributed backend; the quantizer's are --*-backend
     assert "--seed INT, --kmeans-seed INT" in text
+
+
+def preset_parse(command: str, *flags: str):
+    from vqff_ns.scripts.vqff import parse_args
+
+    return parse_args([command, *REQUIRED[command], *flags])
+
+
+@pytest.mark.parametrize("command", ["quantize", "export"])
+def test_preset_sets_the_quantizer_defaults_and_flags_override_it(command):
+    from vqff_ns.quantize.stages import QUANTIZER_PRESETS
+    from vqff_ns.scripts.vqff import resolve_preset
+
+    def resolved(parsed):
+        return checked(resolve_preset(parsed.preset, parsed.quantizer))
+
+    device = default_device()
+    lossless = dataclasses.replace(QUANTIZER_PRESETS["lossless"], device=device)
+    assert resolved(preset_parse(command)) == QuantizerConfig(device=device)
+    assert resolved(preset_parse(command, "--preset", "paper")) == QuantizerConfig(device=device)
+    assert resolved(preset_parse(command, "--preset", "lossless")) == lossless
+    assert resolved(preset_parse(command, "--preset=lossless")) == lossless
+    # A flag after (or before) --preset changes that one value of the preset.
+    for flags in (
+        ["--preset", "lossless", "--n-superpixels", "4096"],
+        ["--n-superpixels", "4096", "--preset", "lossless"],
+    ):
+        config = resolved(preset_parse(command, *flags))
+        assert config.superpixels.n_superpixels == 4096
+        assert config == dataclasses.replace(
+            lossless, superpixels=dataclasses.replace(lossless.superpixels, n_superpixels=4096)
+        )
+    # Setting a value back to the paper's under --preset lossless keeps it (it is not mistaken for "unset").
+    config = resolved(preset_parse(command, "--preset", "lossless", "--label-resolution", "features"))
+    assert config.label_resolution == "features" and config.alpha == 0.025
+    with pytest.raises(SystemExit) as e:
+        preset_parse(command, "--preset", "huge")
+    assert e.value.code == 2
+
+
+def test_preset_in_python_and_a_preset_that_was_not_applied():
+    from vqff_ns.quantize.stages import QUANTIZER_PRESETS
+    from vqff_ns.scripts.vqff import resolve_preset
+
+    export = Export(load_config="c.yml", output="o.vqff", preset="lossless", quantizer=QuantizerConfig())
+    assert resolve_preset(export.preset, export.quantizer) == QUANTIZER_PRESETS["lossless"]
+    custom = QuantizerConfig(alpha=0.2)
+    with pytest.raises(InputError, match="were both given"):
+        resolve_preset("lossless", custom)
+    assert resolve_preset("paper", custom) is custom
+    # Parsed without parse_args (tyro alone), --preset could not reach the quantizer's defaults: refused, not ignored.
+    raw = tyro.cli(Commands, args=["export", *REQUIRED["export"], "--preset", "lossless"])
+    with pytest.raises(InputError, match="was not applied"):
+        resolve_preset(raw.preset, raw.quantizer)
+
+
+def test_export_takes_superpixels_from_the_dataset_image_when_labels_live_at_its_resolution():
+    from vqff_ns.export.exporter import ExportConfig
+    from vqff_ns.quantize.stages import QUANTIZER_PRESETS
+
+    paths = {"load_config": "c.yml", "output": "o.vqff"}
+    assert ExportConfig(**paths).superpixel_image == "rendered"
+    assert ExportConfig(**paths, quantizer=QUANTIZER_PRESETS["lossless"]).superpixel_image == "dataset"
+    kept = ExportConfig(**paths, quantizer=QUANTIZER_PRESETS["lossless"], superpixel_image="rendered")
+    assert kept.superpixel_image == "rendered"

@@ -39,7 +39,7 @@ from vqff_ns.eval.metrics import (
     precision_recall,
     spherical_mean_reference,
 )
-from vqff_ns.vqff import FeatureSet, VQFeatureField
+from vqff_ns.vqff import FeatureSet, VQFeatureField, encode_labels
 
 torch.set_num_threads(1)
 SIG10 = 1.0 / (1.0 + math.exp(-10.0))  # LERF relevancy of a pixel equal to the query, orthogonal to the negative
@@ -187,7 +187,7 @@ def test_ids_at_resolution_block_majority():
 def test_memory_table_of_a_handcrafted_vqff():
     n, h, w, s, d = 2, 2, 3, 2, 4
     vqff = VQFeatureField(
-        labels=np.zeros((n, h, w), dtype=np.uint16),  # 2 * 6 * 2 = 24 bytes
+        labels=np.zeros((n, h, w), dtype=np.uint16),  # 2 * 6 * 2 = 24 bytes in memory, stored deflated
         superpixel_counts=np.array([[6, 0], [6, 0]], dtype=np.int32),  # 16 bytes
         feature_sets={
             "clip": FeatureSet(
@@ -202,9 +202,14 @@ def test_memory_table_of_a_handcrafted_vqff():
     )
     m = memory_table(vqff)
     c = m["sets"]["clip"]
+    labels = encode_labels(vqff.labels)[0].size  # as on disk (format 2): two deflated streams of 12 zero bytes
+    assert 0 < labels < 2 * 24
+    shared = (labels + 16) / 2 * 1e-6
     assert c["codebook_mb"] == pytest.approx(24e-6) and c["tables_mb"] == pytest.approx(4e-6)
-    assert c["shared_mb"] == pytest.approx(20e-6) and c["indices_mb"] == pytest.approx(24e-6)
-    assert c["combined_mb"] == pytest.approx(48e-6) and m["total_mb_per_frame"] == pytest.approx(48e-6)
+    assert c["shared_mb"] == pytest.approx(shared) and c["indices_mb"] == pytest.approx(4e-6 + shared)
+    assert c["combined_mb"] == pytest.approx(28e-6 + shared) and m["total_mb_per_frame"] == pytest.approx(
+        28e-6 + shared
+    )
     assert c["index_bits_per_scale"] == pytest.approx(2.0) and c["index_bits_total"] == pytest.approx(math.log2(6))
     assert c["uncompressed_float32_mb"] == pytest.approx(2 * 6 * 4 * 4 * 1e-6)  # M H W D * 4 bytes per frame
     assert c["paper_layout_mb"] == pytest.approx((2 * 6 * 4 + 6 * 4 * 4 / 2) * 1e-6)  # int32 maps + float32 codes

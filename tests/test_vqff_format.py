@@ -138,7 +138,7 @@ def test_unknown_version(small_vqff, tmp_path):
     _, path, _ = small_vqff
     bad = tmp_path / "future.vqff"
     _rewrite_metadata(path, bad, lambda m: m.update(version=FORMAT_VERSION + 1))
-    with pytest.raises(VQFFFormatError, match="version 2 is not supported"):
+    with pytest.raises(VQFFFormatError, match=f"version {FORMAT_VERSION + 1} is not supported"):
         VQFeatureField.load(bad)
 
 
@@ -246,3 +246,70 @@ def test_lookup_errors(small_vqff):
         vqff.decode(6, 0)
     with pytest.raises(IndexError, match="scale 2 out of range"):
         vqff.decode(0, 2)
+
+
+def _rewrite_as_version_1(path, out):
+    """The same field in format 1's layout: raw label maps under 'labels', no 'labels_dtype' in the header."""
+    from safetensors.numpy import load, save
+
+    raw = path.read_bytes()
+    header = json.loads(raw[8 : 8 + int.from_bytes(raw[:8], "little")])
+    meta = json.loads(header["__metadata__"]["vqff"])
+    tensors = load(raw)
+    tensors["labels"] = VQFeatureField.load(path).labels
+    del tensors["labels_zlib"], tensors["labels_zlib_offsets"]
+    meta["version"] = 1
+    del meta["labels_dtype"]
+    out.write_bytes(save(tensors, metadata={"vqff": json.dumps(meta)}))
+
+
+def test_version_1_files_are_still_read(small_vqff, tmp_path):
+    vqff, path, _ = small_vqff
+    old = tmp_path / "v1.vqff"
+    _rewrite_as_version_1(path, old)
+    loaded = VQFeatureField.load(old)
+    np.testing.assert_array_equal(loaded.labels, vqff.labels)
+    np.testing.assert_array_equal(loaded.default_set.tables, vqff.default_set.tables)
+    assert loaded.decode(3, 1).tobytes() == vqff.decode(3, 1).tobytes()
+
+
+def test_label_maps_are_stored_deflated_and_counted_as_stored(tmp_path):
+    from skimage import data, segmentation, transform
+
+    from vqff_ns.vqff import decode_labels, encode_labels
+
+    image = transform.resize(data.astronaut(), (240, 320))
+    labels = np.stack([segmentation.slic(image, n_segments=n, compactness=20, start_label=0) for n in (512, 2048)])
+    labels = labels.astype(np.uint16)
+    blob, offsets = encode_labels(labels)
+    assert blob.dtype == np.uint8 and offsets.tolist()[0] == 0 and offsets[-1] == blob.size
+    assert blob.size < labels.nbytes / 8  # a superpixel map deflates > 8x (measured ~17x at 480x640)
+    np.testing.assert_array_equal(decode_labels(blob, offsets, "uint16", (240, 320)), labels)
+    s = int(labels.max()) + 1
+    counts = np.stack([np.bincount(f.ravel(), minlength=s) for f in labels]).astype(np.int32)
+    fs = FeatureSet("clip", np.eye(4, dtype=np.float32), np.array([0, 4]), np.zeros((2, 1, s), np.uint8), [0.0])
+    vqff = VQFeatureField(labels=labels, superpixel_counts=counts, feature_sets={"clip": fs}, frame_names=["a", "b"])
+    report = vqff.memory_report()
+    assert report["label_bytes"] == blob.size and report["label_memory_bytes"] == labels.nbytes
+    path = vqff.save(tmp_path / "deflated.vqff")
+    assert path.stat().st_size < labels.nbytes / 4
+    np.testing.assert_array_equal(VQFeatureField.load(path).labels, labels)
+
+
+def test_corrupt_label_streams_are_refused(small_vqff, tmp_path):
+    from safetensors.numpy import load, save
+
+    _, path, _ = small_vqff
+    raw = path.read_bytes()
+    header = json.loads(raw[8 : 8 + int.from_bytes(raw[:8], "little")])
+    tensors = load(raw)
+    broken = dict(tensors, labels_zlib=tensors["labels_zlib"].copy())
+    broken["labels_zlib"][int(tensors["labels_zlib_offsets"][1]) + 2 :] ^= 0x5A  # frame 1 onwards scrambled
+    bad = tmp_path / "bad.vqff"
+    bad.write_bytes(save(broken, metadata=header["__metadata__"]))
+    with pytest.raises(VQFFFormatError, match="label map of frame 1"):
+        VQFeatureField.load(bad)
+    cut = dict(tensors, labels_zlib_offsets=tensors["labels_zlib_offsets"] + 1)
+    bad.write_bytes(save(cut, metadata=header["__metadata__"]))
+    with pytest.raises(VQFFFormatError, match="do not cut"):
+        VQFeatureField.load(bad)

@@ -10,7 +10,9 @@ File layout (``.vqff``, a safetensors file; no pickle anywhere):
 ==============================  =====================  =========================================================
 tensor                          shape                  meaning
 ==============================  =====================  =========================================================
-``labels``                      [N, H, W] uint16/i32   superpixel of each pixel of each frame
+``labels_zlib``                  [B] uint8              each frame's label map [H, W] (uint16/int32, C order), deflated
+                                                       (zlib) and concatenated: frame i is bytes offsets[i]:offsets[i+1]
+``labels_zlib_offsets``           [N + 1] int64          where each frame's deflated label map starts
 ``superpixel_counts``           [N, S] int32           pixels per superpixel (0 = padding past a frame's count)
 ``camera_to_worlds``            [N, 4, 4] float32      optional, nerfstudio convention
 ``sets/<name>/codebook``        [K, D] float16         codes of all scales, scale-major
@@ -18,7 +20,12 @@ tensor                          shape                  meaning
 ``sets/<name>/tables``          [N, M, S] uint16/u32   code (within its scale's block) of each superpixel
 ==============================  =====================  =========================================================
 
+Version 2 stores the label maps deflated (``labels_zlib``; a superpixel map compresses ~17x, 0.61 -> 0.036 MB at
+480x640, so labels at the image's resolution cost almost nothing); version 1 stored them raw as ``labels`` [N, H, W]
+and is still read. Everything else is the same in both.
+
 The header's ``__metadata__["vqff"]`` holds JSON: format version, frame names, image size (the label maps'),
+label dtype,
 batch boundaries, the quantization config, and per feature set its scales, dim and the encoder spec that made the
 features. Label maps may be finer than the feature maps they were quantized from (superpixels at the image's
 resolution, features at 1/f): the header then also holds ``feature_size`` [h, w]; files without it (all files of
@@ -32,6 +39,7 @@ import itertools
 import json
 import math
 import os
+import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,7 +53,9 @@ from vqff_ns.errors import FormatError
 from vqff_ns.io import write_atomic
 
 FORMAT_NAME = "vqff"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
+"""Versions :meth:`VQFeatureField.load` reads: 1 (raw label maps) and 2 (deflated label maps)."""
 _METADATA_KEY = "vqff"
 
 
@@ -64,6 +74,52 @@ def smallest_uint_dtype(max_value: int) -> np.dtype:
 def label_dtype(num_segments: int) -> np.dtype:
     """uint16 while superpixel ids fit, else int32."""
     return np.dtype(np.uint16) if num_segments - 1 <= np.iinfo(np.uint16).max else np.dtype(np.int32)
+
+
+def encode_labels(labels: Int[ndarray, "N H W"]) -> tuple[Int[ndarray, " B"], Int[ndarray, " N1"]]:
+    """Label maps as on disk (format 2): each frame deflated (zlib level 6, little-endian, C order), concatenated,
+    and the [N + 1] offsets of the frames' streams."""
+    streams = [
+        zlib.compress(np.ascontiguousarray(frame, dtype=frame.dtype.newbyteorder("<")).tobytes(), 6) for frame in labels
+    ]
+    offsets = np.zeros(len(streams) + 1, dtype=np.int64)
+    offsets[1:] = np.cumsum([len(z) for z in streams])
+    return np.frombuffer(b"".join(streams), dtype=np.uint8), offsets
+
+
+def decode_labels(
+    blob: Int[ndarray, " B"], offsets: Int[ndarray, " N1"], dtype: str, size: Sequence[int]
+) -> Int[ndarray, "N H W"]:
+    """Inverse of :func:`encode_labels`; raises :class:`VQFFFormatError` for streams that do not decode to [H, W]."""
+    if dtype not in ("uint16", "int32"):
+        raise VQFFFormatError(f"label dtype {dtype!r} is neither uint16 nor int32")
+    offsets = np.asarray(offsets, dtype=np.int64)
+    if (
+        offsets.ndim != 1
+        or offsets.size < 2
+        or offsets[0] != 0
+        or offsets[-1] != blob.size
+        or (np.diff(offsets) < 0).any()
+    ):
+        raise VQFFFormatError(f"labels_zlib_offsets do not cut the {blob.size} label bytes into frames")
+    h, w = (int(v) for v in size)
+    itemsize = np.dtype(dtype).itemsize
+    data = blob.tobytes()
+    labels = np.empty((offsets.size - 1, h, w), dtype=dtype)
+    for i, (start, end) in enumerate(itertools.pairwise(offsets.tolist())):
+        try:
+            raw = zlib.decompress(data[start:end])
+        except zlib.error as e:
+            raise VQFFFormatError(
+                f"the label map of frame {i} does not decompress ({e}); the file is corrupt - quantize/export it again"
+            ) from None
+        if len(raw) != h * w * itemsize:
+            raise VQFFFormatError(
+                f"the label map of frame {i} has {len(raw)} bytes, not the {h}x{w} {dtype} of metadata 'image_size' "
+                "and 'labels_dtype'; the header was edited or the file is corrupt - quantize/export it again"
+            )
+        labels[i] = np.frombuffer(raw, dtype=np.dtype(dtype).newbyteorder("<")).reshape(h, w)
+    return labels
 
 
 @dataclass
@@ -187,11 +243,12 @@ class VQFeatureField:
 
     # ------------------------------------------------------------------ memory
     def memory_report(self) -> dict[str, Any]:
-        """Bytes of each part, per frame and in total, and index bits (log2 of the codebook size, the paper's
+        """Bytes of each part as stored (label maps deflated, codebooks float16), per frame and in total, index bits (log2 of the codebook size, the paper's
         'bits/dim'), plus the size of the same maps uncompressed (float32) and as dense int32 index maps."""
         n = max(1, self.num_frames)
         h, w = self.image_size
-        shared = self.labels.nbytes + self.superpixel_counts.nbytes
+        label_bytes = int(encode_labels(self.labels)[0].nbytes)  # deflated, as on disk
+        shared = label_bytes + self.superpixel_counts.nbytes
         sets = {}
         total = shared
         for name, fs in self.feature_sets.items():
@@ -212,7 +269,8 @@ class VQFeatureField:
         return {
             "num_frames": self.num_frames,
             "image_size": [h, w],
-            "label_bytes": self.labels.nbytes,
+            "label_bytes": label_bytes,
+            "label_memory_bytes": self.labels.nbytes,
             "count_bytes": self.superpixel_counts.nbytes,
             "total_bytes": total,
             "bytes_per_frame": total / n,
@@ -294,6 +352,7 @@ class VQFeatureField:
             "version": FORMAT_VERSION,
             "frame_names": list(self.frame_names),
             "image_size": list(self.image_size),
+            "labels_dtype": str(self.labels.dtype),
             **size,
             "batches": list(self.batches),
             "feature_sets": [
@@ -308,8 +367,10 @@ class VQFeatureField:
         from safetensors.numpy import save
 
         path = Path(path)
+        blob, offsets = encode_labels(self.labels)
         tensors: dict[str, ndarray] = {
-            "labels": np.ascontiguousarray(self.labels),
+            "labels_zlib": blob,
+            "labels_zlib_offsets": offsets,
             "superpixel_counts": np.ascontiguousarray(self.superpixel_counts.astype(np.int32)),
         }
         if self.camera_to_worlds is not None:
@@ -342,8 +403,14 @@ class VQFeatureField:
                     scales=[float(v) for v in spec["scales"]],
                     encoder=spec.get("encoder"),
                 )
+            if meta["version"] == 1:
+                labels = tensors["labels"]
+            else:
+                labels = decode_labels(
+                    tensors["labels_zlib"], tensors["labels_zlib_offsets"], meta["labels_dtype"], meta["image_size"]
+                )
             vqff = cls(
-                labels=tensors["labels"],
+                labels=labels,
                 superpixel_counts=tensors["superpixel_counts"],
                 feature_sets=sets,
                 frame_names=list(meta["frame_names"]),
@@ -482,11 +549,18 @@ def _parse_metadata(header: dict[str, Any], path: Path) -> dict[str, Any]:
     if meta.get("format") != FORMAT_NAME:
         raise VQFFFormatError(f"{path}: format {meta.get('format')!r} is not {FORMAT_NAME!r}")
     version = meta.get("version")
-    if version != FORMAT_VERSION:
+    if version not in READABLE_VERSIONS or isinstance(version, bool):
         raise VQFFFormatError(
-            f"{path}: VQ-FF format version {version} is not supported by this vqff_ns (reads version "
-            f"{FORMAT_VERSION}); upgrade vqff_ns or re-export the scene"
+            f"{path}: VQ-FF format version {version} is not supported by this vqff_ns (reads versions "
+            f"{', '.join(map(str, READABLE_VERSIONS))}); upgrade vqff_ns or re-export the scene"
         )
+    if version >= 2 and (
+        meta.get("labels_dtype") not in ("uint16", "int32")
+        or not isinstance(meta.get("image_size"), list)
+        or len(meta["image_size"]) != 2
+        or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in meta["image_size"])
+    ):
+        raise VQFFFormatError(f"{path}: metadata 'labels_dtype' (uint16/int32) and 'image_size' [H, W] are required")
     _check_metadata_schema(meta, path)
     return meta
 

@@ -63,8 +63,11 @@ class ExportConfig:
     """Feature sets to export (default: all the model offers, e.g. clip and dino)."""
     output_name: str | None = None
     """For models without render_feature_scales: the output holding the feature map, e.g. 'clip'."""
-    superpixel_image: Literal["rendered", "dataset"] = "rendered"
-    """Superpixels on the rendered RGB (consistent with the field) or on the dataset image."""
+    superpixel_image: Literal["rendered", "dataset"] | None = None
+    """Superpixels on the rendered RGB (consistent with the field, at the render's resolution) or on the dataset
+    image (at its full resolution). None: the dataset image when the quantizer's labels live at the image's
+    resolution (``label_resolution='image'``: the 'lossless' preset; a rendered RGB would be at the features'),
+    else the rendered RGB."""
     superpixel_workers: int | None = None
     """Threads computing a batch's superpixels while its feature maps render (None: one per CPU core, up to 16;
     1: one frame at a time, inline). Does not change the file."""
@@ -74,6 +77,10 @@ class ExportConfig:
     """Continue an interrupted export from its last finished batch."""
     eval_num_rays_per_chunk: int | None = None
     """Rays per forward pass while rendering (default: the model's)."""
+
+    def __post_init__(self) -> None:
+        if self.superpixel_image is None:
+            self.superpixel_image = "dataset" if self.quantizer.label_resolution == "image" else "rendered"
 
 
 @dataclass

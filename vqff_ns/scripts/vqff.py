@@ -5,10 +5,12 @@ One dataclass per subcommand, each with a thin ``main()`` over library functions
 
 from __future__ import annotations
 
+import contextvars
 import dataclasses
 import json
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union, get_type_hints
@@ -18,9 +20,10 @@ from rich.console import Console
 from rich.table import Table
 
 from vqff_ns.eqa.cli import EQABatch, SelectFrames
+from vqff_ns.errors import InputError
 from vqff_ns.eval.cli import Eval
 from vqff_ns.lifting.cli import Composite
-from vqff_ns.quantize.stages import QuantizerConfig
+from vqff_ns.quantize.stages import QUANTIZER_PRESETS, QuantizerConfig
 from vqff_ns.synthetic.world_clip.train import WorldCLIPTrainConfig
 
 CONSOLE = Console(width=120)
@@ -55,9 +58,63 @@ def default_device() -> str:
     return "cuda" if torch.cuda.is_available() else "cpu"
 
 
+PresetName = Literal["paper", "lossless"]
+"""Names of :data:`vqff_ns.quantize.stages.QUANTIZER_PRESETS`, as ``--preset`` takes them."""
+
+_PRESET = contextvars.ContextVar("vqff_quantizer_preset", default="paper")
+"""The ``--preset`` of the command line being parsed (:func:`parse_args` sets it while tyro builds the defaults)."""
+
+
 def default_quantizer() -> QuantizerConfig:
-    """The paper's settings, on :func:`default_device`."""
-    return QuantizerConfig(device=default_device())
+    """The settings of the command line's ``--preset`` (the paper's when it names none), on :func:`default_device`."""
+    return dataclasses.replace(QUANTIZER_PRESETS[_PRESET.get()], device=default_device())
+
+
+def _preset_in(args: Sequence[str]) -> str:
+    """The value of ``--preset`` in ``args`` ('paper' without one; an unknown name is left to tyro to refuse)."""
+    name = "paper"
+    for i, arg in enumerate(args):
+        if arg == "--preset" and i + 1 < len(args):
+            name = args[i + 1]
+        elif arg.startswith("--preset="):
+            name = arg.split("=", 1)[1]
+    return name if name in QUANTIZER_PRESETS else "paper"
+
+
+def parse_args(args: Sequence[str] | None = None):
+    """The subcommand of ``ns-vqff`` parsed from ``args`` (default ``sys.argv[1:]``). ``--preset`` is read first, so
+    that the quantizer flags default to the preset's values and every other flag overrides one of them (also in
+    ``--help``)."""
+    args = list(sys.argv[1:] if args is None else args)
+    preset = _preset_in(args)
+    token = _PRESET.set(preset)
+    try:
+        command = tyro.cli(Commands, args=args)
+    finally:
+        _PRESET.reset(token)
+    if isinstance(getattr(command, "quantizer", None), QuantizerConfig):
+        command.quantizer._built_from_preset = preset  # checked by resolve_preset
+    return command
+
+
+def resolve_preset(preset: str, quantizer: QuantizerConfig) -> QuantizerConfig:
+    """``quantizer`` as a command built in Python gets it: a preset other than the paper's replaces a quantizer left at
+    the defaults; a parsed command's quantizer already holds the preset (:func:`parse_args`)."""
+    if type(quantizer) is not QuantizerConfig:  # parsed from flags: built on the preset's values
+        if preset != getattr(quantizer, "_built_from_preset", "paper"):
+            raise InputError(
+                f"--preset {preset} was not applied to the quantizer flags: parse ns-vqff's arguments with "
+                "vqff_ns.scripts.vqff.parse_args (it reads --preset before the other flags)"
+            )
+        return quantizer
+    if preset != "paper" and quantizer == dataclasses.replace(QUANTIZER_PRESETS["paper"], device=quantizer.device):
+        return dataclasses.replace(QUANTIZER_PRESETS[preset], device=quantizer.device)
+    if preset != "paper" and quantizer != dataclasses.replace(QUANTIZER_PRESETS[preset], device=quantizer.device):
+        raise InputError(
+            f"preset={preset!r} and a quantizer with other settings were both given: pass one of them (start from "
+            f"dataclasses.replace(QUANTIZER_PRESETS[{preset!r}], ...) to change a preset)"
+        )
+    return quantizer
 
 
 _DEFERRED: dict[type, type] = {}
@@ -119,6 +176,11 @@ class Quantize:
     """Scale value of each of the M maps (default 0..M-1)."""
     set_name: str = "features"
     """Name of the feature set in the file."""
+    preset: PresetName = field(default_factory=_PRESET.get)
+    """Quantizer settings the flags below start from: 'paper' (the paper's exact settings: superpixels at the feature
+    maps' resolution, 1024, compactness 5, alpha 0.05) or 'lossless' (superpixels at the image's resolution, 2048,
+    compactness 20, alpha 0.025: masks within 0.02 IoU of the uncompressed maps in the lossless benchmark). Read
+    before the other flags, which override single values of it."""
     quantizer: QuantizerFlags = field(default_factory=default_quantizer)
     encoder: Annotated[EncoderArgs, tyro.conf.OmitArgPrefixes] = field(default_factory=EncoderArgs)
     resume: bool = False
@@ -132,7 +194,9 @@ class Quantize:
         from vqff_ns.distributed import distributed_session
         from vqff_ns.quantize.shards import check_output
 
-        config = checked(self.quantizer)  # settings that cannot work are refused here, before any work
+        config = checked(
+            resolve_preset(self.preset, self.quantizer)
+        )  # settings that cannot work are refused here, before any work
         check_output(self.output, resume=self.resume, overwrite=self.overwrite)
         with distributed_session(config.device, self.backend) as ctx:
             self._run(config, ctx)
@@ -276,10 +340,16 @@ class Export:
     """Feature sets to export (default: all the model offers)."""
     output_name: str | None = None
     """For other nerfstudio models: the output holding the feature map."""
-    superpixel_image: str = "rendered"
-    """Superpixels on the 'rendered' RGB or the 'dataset' image."""
+    superpixel_image: str | None = None
+    """Superpixels on the 'rendered' RGB (at the render's resolution) or the 'dataset' image (at its full
+    resolution); default: 'dataset' when --label-resolution is 'image' (--preset lossless), else 'rendered'."""
     superpixel_workers: int | None = None
     """Threads computing superpixels while the feature maps render (default: one per CPU core, up to 16; 1: inline)."""
+    preset: PresetName = field(default_factory=_PRESET.get)
+    """Quantizer settings the flags below start from: 'paper' (the paper's exact settings: superpixels at the feature
+    maps' resolution, 1024, compactness 5, alpha 0.05) or 'lossless' (superpixels at the image's resolution, 2048,
+    compactness 20, alpha 0.025: masks within 0.02 IoU of the uncompressed maps in the lossless benchmark). Read
+    before the other flags, which override single values of it."""
     quantizer: QuantizerFlags = field(default_factory=default_quantizer)
     resume: bool = False
     """Continue an interrupted export from its last finished batch (with any number of torchrun ranks)."""
@@ -298,13 +368,13 @@ class Export:
         # Everything that can be refused is refused before the run loads (minutes on a big scene).
         if self.split not in ("train", "eval", "all"):
             raise InputError(f"--split must be 'all', 'train' or 'eval', got {self.split!r}")
-        if self.superpixel_image not in ("rendered", "dataset"):
+        if self.superpixel_image not in (None, "rendered", "dataset"):
             raise InputError(f"--superpixel-image must be 'rendered' or 'dataset', got {self.superpixel_image!r}")
         if self.superpixel_workers is not None and self.superpixel_workers < 1:
             raise InputError(f"--superpixel-workers must be >= 1 (1: inline), got {self.superpixel_workers}")
         if not math.isfinite(self.downscale) or self.downscale <= 0:
             raise InputError(f"--downscale must be a number > 0 (4: a quarter of the resolution), got {self.downscale}")
-        quantizer = checked(self.quantizer)
+        quantizer = checked(resolve_preset(self.preset, self.quantizer))
         check_output(self.output, resume=self.resume, overwrite=self.overwrite)
         # eval_setup renders on CUDA whenever it exists: one GPU per rank then.
         with distributed_session(default_device(), self.backend) as ctx:
@@ -569,7 +639,7 @@ def run(command) -> int:
 
 def entrypoint() -> None:
     tyro.extras.set_accent_color("bright_yellow")
-    sys.exit(run(tyro.cli(Commands)))
+    sys.exit(run(parse_args()))
 
 
 if __name__ == "__main__":

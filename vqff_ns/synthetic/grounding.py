@@ -99,6 +99,12 @@ class GroundingConfig:
     seed_points_stride: int | None = None
     """vqff-langsplat: seed the Gaussians from a point cloud of every stride-th pixel's depth (as COLMAP's sparse
     points seed splatfacto; geometry, no feature); None: random seed Gaussians."""
+    lerf_variant: Literal["tiny", "default"] = "tiny"
+    """vqff-lerf's preset: 'tiny' (vqff-lerf-tiny with the room settings of ``SYNTHETIC_ROOM_LERF``: CPU sizes) or
+    'default' (``ns-train vqff-lerf``: LERF's model sizes, for a GPU; scene contraction off, the room is bounded)."""
+    use_dino: bool = False
+    """vqff-lerf: train the DINO head too, on a random-init ViT-S/8 teacher (no DINO weights can be downloaded
+    here: its cost and its loss are LERF's, its targets carry no semantics)."""
 
 
 def room_scene(config: GroundingConfig):
@@ -118,14 +124,17 @@ def room_scene(config: GroundingConfig):
 
 
 def world_clip_trainer_config(scene_dir: Path, output_dir: Path, config: GroundingConfig, device: str = "cpu"):
-    """vqff-lerf-tiny (room settings) trained through the CLIP-pyramid teacher encoded by the world CLIP: no
-    precomputed features, no DINO, no encoder spec file (the pyramid's encoder is the one recorded)."""
+    """vqff-lerf (``config.lerf_variant``; vqff-lerf-tiny with the room settings by default) trained through the
+    CLIP-pyramid teacher encoded by the world CLIP: no precomputed features, no encoder spec file (the pyramid's
+    encoder is the one recorded); DINO only with ``config.use_dino``."""
     from vqff_ns.data.pyramid import CLIPPyramidConfig
+    from vqff_ns.encoders import DINOEncoderConfig
     from vqff_ns.encoders.openclip import world_clip_config
-    from vqff_ns.synthetic.pipeline import SYNTHETIC_ROOM_LERF, lerf_tiny_trainer_config
+    from vqff_ns.synthetic.pipeline import SYNTHETIC_ROOM_LERF, lerf_variant_trainer_config
 
-    trainer = lerf_tiny_trainer_config(
-        scene_dir, output_dir, config.iterations, device=device, model_overrides=SYNTHETIC_ROOM_LERF
+    overrides = SYNTHETIC_ROOM_LERF if config.lerf_variant == "tiny" else {"disable_scene_contraction": True}
+    trainer = lerf_variant_trainer_config(
+        scene_dir, output_dir, config.iterations, config.lerf_variant, device=device, model_overrides=overrides
     )
     dm = trainer.pipeline.datamanager
     dm.teacher = "clip-pyramid"
@@ -133,7 +142,9 @@ def world_clip_trainer_config(scene_dir: Path, output_dir: Path, config: Groundi
     dm.pyramid = CLIPPyramidConfig(tile_size_range=config.tile_size_range, num_tile_sizes=config.num_tile_sizes)
     dm.features_encoder_spec = None
     dm.features_dir = None
-    dm.use_dino = False
+    dm.use_dino = config.use_dino
+    if config.use_dino:
+        dm.dino = DINOEncoderConfig(model_name="vit_small_patch8_224_dino", pretrained=False)
     dm.train_num_rays_per_batch = config.rays
     return trainer
 
@@ -260,7 +271,7 @@ def run_grounding(
             downscale=config.downscale,
             # vqff-langsplat: its 3 semantic levels (the model's default scales).
             scales=np.linspace(0.0, 1.5, config.export_scales).tolist() if config.field == "lerf" else None,
-            quantizer=QuantizerConfig(superpixels=SuperpixelConfig(n_superpixels=config.n_superpixels)),
+            quantizer=QuantizerConfig(superpixels=SuperpixelConfig(n_superpixels=config.n_superpixels), device=device),
         )
         (output_dir / "scene.vqff").unlink(missing_ok=True)
         vqff, _ = export_pipeline(run.pipeline, export, progress=False, job={"step": run.step})
@@ -283,8 +294,8 @@ def run_grounding(
         scales = source.sets[name].scales
         rendered: dict[str, dict[str, list]] = {text: {"maps": [], "max": []} for text in texts}
         render_s = score_s = 0.0
-        pos = torch.as_tensor(embeddings, dtype=torch.float32)
-        neg = torch.as_tensor(negatives, dtype=torch.float32)
+        pos = torch.as_tensor(embeddings, dtype=torch.float32, device=source.device)
+        neg = torch.as_tensor(negatives, dtype=torch.float32, device=source.device)
         with torch.no_grad():
             for i in range(source.num_frames):
                 t = time.perf_counter()

@@ -193,10 +193,26 @@ def lerf_tiny_trainer_config(
     """The ``vqff-lerf-tiny`` preset as ``ns-train vqff-lerf-tiny`` runs it, learning the scene's precomputed
     features; only what a synthetic scene changes differs (teacher, exact poses, no evaluation, ``iterations``:
     None keeps the preset's)."""
-    from vqff_ns.configs.methods import TINY_ITERATIONS, make_vqff_lerf_method
+    from vqff_ns.configs.methods import TINY_ITERATIONS
 
     iterations = TINY_ITERATIONS if iterations is None else iterations
-    config = _learn_synthetic_features(make_vqff_lerf_method("tiny").config, scene_dir, output_dir, iterations, device)
+    return lerf_variant_trainer_config(scene_dir, output_dir, iterations, "tiny", device, model_overrides)
+
+
+def lerf_variant_trainer_config(
+    scene_dir: Path,
+    output_dir: Path,
+    iterations: int,
+    variant: str = "default",
+    device: Literal["cpu", "cuda"] = "cpu",
+    model_overrides: dict[str, Any] | None = None,
+):
+    """The ``vqff-lerf`` preset of ``variant`` ('default': ``ns-train vqff-lerf``; 'tiny', 'lite', 'big') with its own
+    model settings, learning the scene's precomputed features for ``iterations`` (as :func:`lerf_tiny_trainer_config`;
+    :func:`lerf_trainer_config` is the default preset with ``TINY_LERF_MODEL``'s sizes)."""
+    from vqff_ns.configs.methods import make_vqff_lerf_method
+
+    config = _learn_synthetic_features(make_vqff_lerf_method(variant).config, scene_dir, output_dir, iterations, device)
     for key, value in (model_overrides or {}).items():
         setattr(config.pipeline.model, key, value)
     return config
