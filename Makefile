@@ -22,7 +22,7 @@ demo: setup
 	$(VENV)/bin/ns-vqff demo --output-dir demo
 
 test: setup
-	$(PY) -m pytest -q -ra
+	$(PY) -m pytest -q -ra -n auto --dist loadgroup
 
 lint: setup
 	$(VENV)/bin/ruff check vqff_ns tests benchmarks

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 
 import numpy as np
@@ -16,7 +17,22 @@ sys.modules["open3d"] = None  # type: ignore[assignment]
 pytest_plugins = ["world_fixtures"]
 
 
+WORLD_RUN_FILES = frozenset(
+    {"test_demo.py", "test_grounding.py", "test_pipeline.py", "test_world_eqa.py", "test_world_lifting.py"}
+)
+"""Test files using the session's world run (``world_fixtures.py``): one xdist group, so it is trained once."""
+
+if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
+    # Under pytest-xdist (`make test`: one worker per core), each worker gets its share of the cores for torch.
+    torch.set_num_threads(max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
+
+
 def pytest_collection_modifyitems(config, items):
+    # With `--dist loadgroup` (make test), a file's tests run on one worker (its module fixtures are made once), and
+    # the files of the world run share one.
+    for item in items:
+        name = item.path.name
+        item.add_marker(pytest.mark.xdist_group("world" if name in WORLD_RUN_FILES else name))
     if torch.cuda.is_available():
         return
     skip = pytest.mark.skip(reason="needs CUDA")
@@ -130,9 +146,17 @@ def tiny_nerfacto_config(data, output_dir, iterations=3):
 
 def train(config):
     """Runs a nerfstudio TrainerConfig in-process; returns the path of its config.yml."""
-    config.set_timestamp()
-    config.save_config()  # ns-train does this before training
-    trainer = config.setup(local_rank=0, world_size=1)
-    trainer.setup()
-    trainer.train()
-    return config.get_base_dir() / "config.yml"
+    from vqff_ns.runs import train_in_process
+
+    return train_in_process(config)[1]
+
+
+@pytest.fixture(autouse=True)
+def _forget_nerfstudio_event_writers():
+    """nerfstudio's event writers are process-global: a test that trains through ``Trainer`` directly leaves its
+    writers behind, and a later training in the same worker would write into that test's (gone) folder."""
+    yield
+    if "nerfstudio.utils.writer" in sys.modules:
+        from vqff_ns.runs import reset_event_writers
+
+        reset_event_writers()

@@ -347,3 +347,43 @@ def _check_implementation(
 def _short(err: BaseException) -> str:
     text = " ".join(f"{type(err).__name__}: {err}".split())
     return text if len(text) <= _MAX_CAUSE_CHARS else text[:_MAX_CAUSE_CHARS] + " ..."
+
+
+def train_in_process(config, num_threads: int | None = None, seed: int | None = None):
+    """Trains a nerfstudio ``TrainerConfig`` in this process as ``ns-train`` does (timestamp, ``config.yml``,
+    ``Trainer.setup``, ``train``); returns ``(trainer, path of config.yml)``.
+
+    ``seed``: ``torch.manual_seed`` first (None: the caller's RNG state); ``num_threads``: torch CPU threads during
+    training (restored after). nerfstudio's writer module keeps process-global event writers and appends one set per
+    ``Trainer.setup`` without ever removing them, so in one process a second training would also log into the first
+    one's folder (and fail once that folder is gone): they are closed and forgotten after training
+    (:func:`reset_event_writers`).
+    """
+    config.set_timestamp()
+    config.save_config()
+    if seed is not None:
+        torch.manual_seed(seed)
+    previous = torch.get_num_threads()
+    if num_threads:
+        torch.set_num_threads(num_threads)
+    try:
+        trainer = config.setup(local_rank=0, world_size=1)
+        trainer.setup()
+        trainer.train()
+    finally:
+        torch.set_num_threads(previous)
+        reset_event_writers()
+    return trainer, config.get_base_dir() / "config.yml"
+
+
+def reset_event_writers() -> None:
+    """Closes nerfstudio's global event writers (tensorboard files flushed) and empties its writer state."""
+    from nerfstudio.utils import writer
+
+    for event_writer in writer.EVENT_WRITERS:
+        tb = getattr(event_writer, "tb_writer", None)
+        if tb is not None:
+            tb.close()
+    writer.EVENT_WRITERS.clear()
+    writer.EVENT_STORAGE.clear()
+    writer.GLOBAL_BUFFER.clear()

@@ -183,13 +183,10 @@ def splatfacto_run_config(
 
 
 def train_run(config) -> tuple[object, Path]:
-    """Trains a TrainerConfig in-process; returns (trainer, its config.yml)."""
-    config.set_timestamp()
-    config.save_config()
-    trainer = config.setup(local_rank=0, world_size=1)
-    trainer.setup()
-    trainer.train()
-    return trainer, config.get_base_dir() / "config.yml"
+    """Trains a TrainerConfig in-process (the caller's RNG state); returns (trainer, its config.yml)."""
+    from vqff_ns.runs import train_in_process
+
+    return train_in_process(config)
 
 
 def score_renders(model, dataset, data: Path, prompt: str, editor) -> dict[str, float]:

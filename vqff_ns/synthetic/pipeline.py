@@ -282,22 +282,10 @@ def langsplat_trainer_config(
 
 
 def train(config, num_threads: int | None = None) -> Path:
-    """Trains with nerfstudio's ``Trainer`` (as ``ns-train``) and returns the run's ``config.yml``."""
-    import torch
+    """Trains with nerfstudio's ``Trainer`` (as ``ns-train``, seed 0) and returns the run's ``config.yml``."""
+    from vqff_ns.runs import train_in_process
 
-    config.set_timestamp()
-    config.save_config()
-    torch.manual_seed(0)
-    previous = torch.get_num_threads()
-    if num_threads:
-        torch.set_num_threads(num_threads)
-    try:
-        trainer = config.setup(local_rank=0, world_size=1)
-        trainer.setup()
-        trainer.train()
-    finally:
-        torch.set_num_threads(previous)
-    return config.get_base_dir() / "config.yml"
+    return train_in_process(config, num_threads=num_threads, seed=0)[1]
 
 
 def downsample_mask(mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
