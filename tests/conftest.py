@@ -17,10 +17,9 @@ sys.modules["open3d"] = None  # type: ignore[assignment]
 pytest_plugins = ["world_fixtures"]
 
 
-WORLD_RUN_FILES = frozenset(
-    {"test_demo.py", "test_grounding.py", "test_pipeline.py", "test_world_eqa.py", "test_world_lifting.py"}
-)
-"""Test files using the session's world run (``world_fixtures.py``): one xdist group, so it is trained once."""
+WORLD_RUN_FIXTURES = frozenset({"world_demo", "world_grounding"})
+"""The session's world run (``world_fixtures.py``): the tests using it are one xdist group, so it is trained once
+(a test that asks for it through ``request.getfixturevalue`` says so with the ``world_run`` mark)."""
 
 if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
     # Under pytest-xdist (`make test`: one worker per core), each worker gets its share of the cores for torch.
@@ -29,10 +28,10 @@ if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
 
 def pytest_collection_modifyitems(config, items):
     # With `--dist loadgroup` (make test), a file's tests run on one worker (its module fixtures are made once), and
-    # the files of the world run share one.
+    # the tests of the world run share one.
     for item in items:
-        name = item.path.name
-        item.add_marker(pytest.mark.xdist_group("world" if name in WORLD_RUN_FILES else name))
+        world = WORLD_RUN_FIXTURES & set(getattr(item, "fixturenames", ())) or item.get_closest_marker("world_run")
+        item.add_marker(pytest.mark.xdist_group("world" if world else item.path.name))
     if torch.cuda.is_available():
         return
     skip = pytest.mark.skip(reason="needs CUDA")

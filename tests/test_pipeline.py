@@ -39,7 +39,7 @@ def cli(*args) -> int:
     return run(tyro.cli(Commands, args=[str(a) for a in args]))
 
 
-@pytest.fixture(scope="module", params=["langsplat", "lerf"])
+@pytest.fixture(scope="module", params=["langsplat", pytest.param("lerf", marks=pytest.mark.world_run)])
 def demo_run(request, tmp_path_factory):
     from vqff_ns.synthetic.demo import run_demo
 

@@ -512,8 +512,9 @@ class Demo:
     """Object to find (default: the scene's first object, 'cat')."""
     field: Literal["lerf", "langsplat", "none"] = "lerf"
     """Field to train: vqff-lerf (CLIP pyramid on nerfacto, the main pipeline), vqff-langsplat (splats from the seed
-    points; precomputed teacher only: its region teacher does not run on the world CLIP yet), or none (quantize the
-    ground-truth features: the core engine alone, precomputed teacher)."""
+    points; the demo trains it on the precomputed teacher only: its region teacher on the world CLIP is scored by
+    `benchmarks/grounding_benchmark.py --field langsplat`), or none (quantize the ground-truth features: the core
+    engine alone, precomputed teacher)."""
     teacher: Literal["world-clip", "precomputed"] | None = None
     """What the field learns from. world-clip (the default for lerf): the scene has no features; vqff-lerf-tiny learns
     LERF's CLIP pyramid of the images, encoded by the shipped world CLIP, and the prompt is embedded by the same
