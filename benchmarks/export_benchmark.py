@@ -19,6 +19,8 @@ it, else a random unit vector); the negatives are the scene's other embeddings o
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import itertools
 import json
 import sys
 import time
@@ -101,6 +103,15 @@ def summarize_render_stats(per_view: list[dict]) -> dict:
     }
 
 
+def _at_finer_resolution(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two [N, H, W] mask stacks at the larger one's resolution (the other nearest-upsampled)."""
+    from vqff_ns.eval.masks import upsample_mask
+
+    if a.shape[1] * a.shape[2] < b.shape[1] * b.shape[2]:
+        return np.stack([upsample_mask(m, b.shape[1:]) for m in a]), b
+    return a, np.stack([upsample_mask(m, a.shape[1:]) for m in b])
+
+
 def compare_exports(path_a: Path, path_b: Path, data_dir: Path, device: torch.device) -> dict:
     """Query results of two exports of the same run: for each prompt (the scene's embeddings in turn, the others as
     negatives), the fraction of frames with the same best scale and the IoU of every frame's mask."""
@@ -126,6 +137,8 @@ def compare_exports(path_a: Path, path_b: Path, data_dir: Path, device: torch.de
         gaps.append(np.mean(np.abs(ra.best_scale - rb.best_scale)))
         rel_diff.append(np.abs(ra.max_relevancy - rb.max_relevancy).max())
         ma, mb = masks_for_frames(ra), masks_for_frames(rb)
+        if ma.shape != mb.shape:  # label maps at another resolution (a 'lossless' export): compare at the finer
+            ma, mb = _at_finer_resolution(ma, mb)
         inter = (ma & mb).sum(axis=(1, 2))
         union = (ma | mb).sum(axis=(1, 2))
         ious.extend(np.where(union > 0, inter / np.maximum(union, 1), 1.0).tolist())
@@ -142,13 +155,17 @@ def compare_exports(path_a: Path, path_b: Path, data_dir: Path, device: torch.de
 
 
 def bench_run(
-    load_config: Path, args, on_export: Callable[[dict], None] | None = None, render_path: str | None = None
+    load_config: Path,
+    args,
+    on_export: Callable[[dict], None] | None = None,
+    render_path: str | None = None,
+    preset: str = "paper",
 ) -> dict:
     """Export and query figures of one run; ``on_export(report)`` gets the export's figures before the (slower)
     query comparison runs, so that they survive a comparison that runs out of time. ``render_path`` sets
-    vqff-lerf's ``feature_render_path`` (None: the run's)."""
+    vqff-lerf's ``feature_render_path`` (None: the run's); ``preset`` is the quantizer preset (``--preset``)."""
     from vqff_ns.export.exporter import ExportConfig, FieldFrameSource, export_pipeline
-    from vqff_ns.quantize.quantizer import QuantizerConfig
+    from vqff_ns.quantize.stages import QUANTIZER_PRESETS
     from vqff_ns.query.masks import QueryEngine, masks_for_frames
     from vqff_ns.runs import load_run
 
@@ -157,11 +174,13 @@ def bench_run(
     pipeline, step = run.pipeline, run.step
     load_s = time.perf_counter() - t
     render_stats = record_render_stats(pipeline.model, render_path)
-    suffix = "" if render_path is None else f"_{render_path}"
+    suffix = ("" if render_path is None else f"_{render_path}") + ("" if preset == "paper" else f"_{preset}")
     output = Path(args.work_dir) / f"{load_config.parent.parent.name}_{load_config.parent.name}{suffix}.vqff"
     output.parent.mkdir(parents=True, exist_ok=True)
     output.unlink(missing_ok=True)
-    quantizer = QuantizerConfig(batch_size=args.batch_size, device=str(pipeline.model.device))
+    quantizer = dataclasses.replace(
+        QUANTIZER_PRESETS[preset], batch_size=args.batch_size, device=str(pipeline.model.device)
+    )
     if args.codebook_size is not None:
         quantizer.codebook_size = args.codebook_size
     config = ExportConfig(load_config=load_config, output=output, downscale=args.downscale, quantizer=quantizer)
@@ -180,6 +199,8 @@ def bench_run(
             for name, info in source.sets.items()
         },
         "batch_size": quantizer.batch_size,
+        "preset": preset,
+        "superpixel_image": config.superpixel_image,
         "export_s_per_frame": stats.total_s / frames,
         "stage_s_per_frame": {k: v / frames for k, v in stats.stages.items()},
         "peak_gpu_mb": None if stats.peak_gpu_bytes is None else stats.peak_gpu_bytes / 2**20,
@@ -260,15 +281,15 @@ def markdown(reports: list[dict], device: str) -> str:
         size = "x".join(map(str, r["resolution"]))
         per = " | ".join(f"{r['stage_s_per_frame'].get(k, 0.0):.4f}" for k in stages)
         peak = "n/a" if r["peak_gpu_mb"] is None else f"{r['peak_gpu_mb']:.0f}"
-        lines.append(
-            f"| {r['method']} | {r['frames']} | {size} | {sets} | {r['export_s_per_frame']:.4f} | {per} | {peak} |"
-        )
+        run = r["method"] + ("" if r.get("preset", "paper") == "paper" else f" ({r['preset']})")
+        lines.append(f"| {run} | {r['frames']} | {size} | {sets} | {r['export_s_per_frame']:.4f} | {per} | {peak} |")
     lines.append("\n| run | query (VQ-FF) ms, all frames | + masks ms | render + relevancy ms | ratio | same scale |")
     lines.append("|---|---|---|---|---|---|")
     for r in reports:
         q = r["query"]
+        run = r["method"] + ("" if r.get("preset", "paper") == "paper" else f" ({r['preset']})")
         lines.append(
-            f"| {r['method']} | {q['vqff_ms_all_frames']:.2f} | {q['vqff_with_masks_ms_all_frames']:.2f} | "
+            f"| {run} | {q['vqff_ms_all_frames']:.2f} | {q['vqff_with_masks_ms_all_frames']:.2f} | "
             f"{q['render_ms_all_frames']:.0f} | {q['speedup']:.0f}x ({q['speedup_with_masks']:.0f}x with masks) | "
             f"{q['same_best_scale_fraction']:.2f} (mean index gap {q['best_scale_index_mean_abs_diff']:.1f}) |"
         )
@@ -298,6 +319,14 @@ def main() -> None:
         help="vqff-lerf: export once per render path (the first is the baseline whose query results the others are "
         "compared with); default: the run's setting, once",
     )
+    parser.add_argument(
+        "--presets",
+        nargs="+",
+        default=["paper"],
+        choices=["paper", "lossless"],
+        help="quantizer presets to export with, one export each (issue 18: the export time of 'lossless' vs 'paper'; "
+        "the first is the baseline whose query results the others are compared with)",
+    )
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args()
     device = torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu"
@@ -312,8 +341,8 @@ def main() -> None:
     comparisons: list[dict] = []
     for c in args.load_config:
         runs = []
-        for render_path in args.feature_render_paths or [None]:
-            runs.append(bench_run(Path(c), args, on_export=write, render_path=render_path))
+        for render_path, preset in itertools.product(args.feature_render_paths or [None], args.presets):
+            runs.append(bench_run(Path(c), args, on_export=write, render_path=render_path, preset=preset))
             reports.append(runs[-1])
             write()
         if len(runs) > 1:  # the first path's export is the baseline of the others' query results
@@ -321,7 +350,8 @@ def main() -> None:
             device_t = torch.device("cuda" if torch.cuda.is_available() else "cpu")
             for other in runs[1:]:
                 comparison = compare_exports(Path(runs[0]["output"]), Path(other["output"]), data_dir, device_t)
-                comparisons.append({"baseline": runs[0].get("feature_render_path"), **comparison})
+                baseline = {"baseline": runs[0].get("feature_render_path"), "baseline_preset": runs[0]["preset"]}
+                comparisons.append({**baseline, **comparison})
                 reports[-1]["query_vs_baseline_export"] = comparisons[-1]
                 write()
     print(markdown(reports, device))

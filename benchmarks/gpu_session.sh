@@ -12,8 +12,8 @@
 #   bash benchmarks/gpu_session.sh lifting     # semantic lifting alone (splatfacto, naive vs semantic figures)
 #   bash benchmarks/gpu_session.sh eval        # ns-vqff eval tables
 #   bash benchmarks/gpu_session.sh tests       # the gpu-marked tests
-#   bash benchmarks/gpu_session.sh lossless    # issue 18: the lossless ablation at LERF's size (paper, lossless and
-#                                              # 1/2-resolution rows; ROWS="all" or indices), then the gpu tests
+#   bash benchmarks/gpu_session.sh lossless    # issue 18: export time --preset lossless vs paper (short vqff-lerf run),
+#                                              # then the ablation at LERF's size (paper, lossless, 1/2-resolution rows)
 #   bash benchmarks/gpu_session.sh grounding   # issue 16 item 4: vqff-lerf (default preset, DINO on) through the
 #                                              # world-CLIP pyramid at LERF's sizes, exported at 30 scales, queried
 #   bash benchmarks/gpu_session.sh finish      # right after lerf: lifting, gpu tests, vqff-langsplat export again
@@ -116,10 +116,18 @@ tests)
     timeout 400 python3 -m pytest -q -p no:cacheprovider tests -m gpu 2>&1 | tee "$OUT/gpu_tests.log" | tail -15
     ;;
 lossless)
-    timeout "${LOSSLESS_TIMEOUT_S:-420}" python3 benchmarks/lossless_benchmark.py --preset gpu --device cuda --quiet \
-        --rows ${ROWS:-0 7 9} --workdir /tmp/lossless --output "$OUT/lossless_gpu.json" 2>"$OUT/lossless.log" | tail -40
-    timeout 100 python3 -m pytest -q -p no:cacheprovider tests -m gpu -k "not rasterize and not langsplat" 2>&1 \
-        | tee "$OUT/gpu_tests.log" | tail -5
+    # Issue 18 in one call: the export time of --preset lossless vs paper on a short vqff-lerf run (24 frames of
+    # 240x320, features rendered at 1/2 = 120x160, 30 scales + DINO), then the ablation at LERF's size.
+    timeout 150 python3 benchmarks/lerf_benchmark.py --preset gpu-export --device cuda --skip-naive \
+        --time-budget-s "${LERF_BUDGET_S:-25}" --scene-dir /tmp/lerf_scene --work-dir /tmp/lerf_runs \
+        --output "$OUT/lerf_gpu_export_run.json" 2>"$OUT/lerf_train.log"
+    cfg=$(find /tmp/lerf_runs/gpu-export -name config.yml | sort | tail -1)
+    [ -n "$cfg" ] && timeout 150 python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 2 \
+        --presets paper lossless --render-frames 2 --repeats 3 --work-dir /tmp/export_presets \
+        --output "$OUT/export_presets_gpu.json" --quiet 2>"$OUT/export_presets.log" | tail -12
+    timeout "${LOSSLESS_TIMEOUT_S:-270}" python3 benchmarks/lossless_benchmark.py --preset gpu --device cuda --quiet \
+        --rows ${ROWS:-0 7 9} --workdir /tmp/lossless --output "$OUT/lossless_gpu.json" 2>"$OUT/lossless.log" | tail -30
+    (cd "$OUT" && tar cf logs.tar ./*.log && rm -f ./*.log)
     ;;
 grounding)
     timeout "${GROUNDING_TIMEOUT_S:-540}" python3 benchmarks/grounding_benchmark.py --device cuda --lerf-variant default \
