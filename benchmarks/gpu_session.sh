@@ -88,6 +88,12 @@ lerf-profile)
         --render-frames 4 --feature-render-paths ${RENDER_PATHS:-reference fused} --work-dir /tmp/export_lerf \
         --output "$OUT/export_lerf_gpu.json" --quiet 2>"$OUT/export_lerf.log"
     tail -3 "$OUT/export_lerf.log"
+    # PRESETS=1: also issue 18's export time, --preset lossless vs paper, on the same run at 1/2 resolution.
+    if [ -n "${PRESETS:-}" ] && [ -n "$cfg" ]; then
+        timeout "${PRESETS_TIMEOUT_S:-100}" python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 2 \
+            --presets paper lossless --render-frames 1 --repeats 3 --work-dir /tmp/export_presets \
+            --output "$OUT/export_presets_gpu.json" --quiet 2>"$OUT/export_presets.log" | tail -8
+    fi
     (cd "$OUT" && tar cf logs.tar ./*.log && rm -f ./*.log)
     ;;
 langsplat)
