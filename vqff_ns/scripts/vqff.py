@@ -93,7 +93,8 @@ def parse_args(args: Sequence[str] | None = None):
     finally:
         _PRESET.reset(token)
     if isinstance(getattr(command, "quantizer", None), QuantizerConfig):
-        command.quantizer._built_from_preset = preset  # checked by resolve_preset
+        # Which preset the flags were parsed onto, for resolve_preset (a command parsed by tyro.cli alone has none).
+        command.quantizer._built_from_preset = preset
     return command
 
 
@@ -151,6 +152,17 @@ def checked(config: Any) -> Any:
     return cls(**{f.name: checked(getattr(config, f.name)) for f in dataclasses.fields(cls)})
 
 
+PresetFlag = Annotated[
+    PresetName,
+    tyro.conf.arg(
+        help="Quantizer settings the flags below start from: 'paper' (the paper's exact settings: superpixels at the "
+        "feature maps' resolution, 1024, compactness 5, alpha 0.05) or 'lossless' (superpixels at the image's "
+        "resolution, 2048, compactness 20, alpha 0.025: masks within 0.02 IoU of the uncompressed maps in the lossless "
+        "benchmark). Read before the other flags, which override single values of it."
+    ),
+]
+"""``--preset`` as ``quantize`` and ``export`` take it (:func:`parse_args` applies it)."""
+
 QuantizerFlags = Annotated[
     QuantizerConfig,
     tyro.conf.OmitArgPrefixes,
@@ -176,11 +188,7 @@ class Quantize:
     """Scale value of each of the M maps (default 0..M-1)."""
     set_name: str = "features"
     """Name of the feature set in the file."""
-    preset: PresetName = field(default_factory=_PRESET.get)
-    """Quantizer settings the flags below start from: 'paper' (the paper's exact settings: superpixels at the feature
-    maps' resolution, 1024, compactness 5, alpha 0.05) or 'lossless' (superpixels at the image's resolution, 2048,
-    compactness 20, alpha 0.025: masks within 0.02 IoU of the uncompressed maps in the lossless benchmark). Read
-    before the other flags, which override single values of it."""
+    preset: PresetFlag = field(default_factory=_PRESET.get)
     quantizer: QuantizerFlags = field(default_factory=default_quantizer)
     encoder: Annotated[EncoderArgs, tyro.conf.OmitArgPrefixes] = field(default_factory=EncoderArgs)
     resume: bool = False
@@ -194,9 +202,8 @@ class Quantize:
         from vqff_ns.distributed import distributed_session
         from vqff_ns.quantize.shards import check_output
 
-        config = checked(
-            resolve_preset(self.preset, self.quantizer)
-        )  # settings that cannot work are refused here, before any work
+        # Settings that cannot work are refused here, before any work.
+        config = checked(resolve_preset(self.preset, self.quantizer))
         check_output(self.output, resume=self.resume, overwrite=self.overwrite)
         with distributed_session(config.device, self.backend) as ctx:
             self._run(config, ctx)
@@ -345,11 +352,7 @@ class Export:
     resolution); default: 'dataset' when --label-resolution is 'image' (--preset lossless), else 'rendered'."""
     superpixel_workers: int | None = None
     """Threads computing superpixels while the feature maps render (default: one per CPU core, up to 16; 1: inline)."""
-    preset: PresetName = field(default_factory=_PRESET.get)
-    """Quantizer settings the flags below start from: 'paper' (the paper's exact settings: superpixels at the feature
-    maps' resolution, 1024, compactness 5, alpha 0.05) or 'lossless' (superpixels at the image's resolution, 2048,
-    compactness 20, alpha 0.025: masks within 0.02 IoU of the uncompressed maps in the lossless benchmark). Read
-    before the other flags, which override single values of it."""
+    preset: PresetFlag = field(default_factory=_PRESET.get)
     quantizer: QuantizerFlags = field(default_factory=default_quantizer)
     resume: bool = False
     """Continue an interrupted export from its last finished batch (with any number of torchrun ranks)."""
