@@ -144,6 +144,46 @@ def test_superpixels_ahead_on_threads_give_the_same_file(synthetic_dir, tmp_path
     assert not (tmp_path / "x.vqff.parts").exists()  # refused before anything was written
 
 
+def test_superpixels_ahead_at_the_image_resolution_give_the_same_file(synthetic_dir, tmp_path):
+    """Labels finer than the feature maps (the 'lossless' preset): the worker threads compute the labels and their
+    feature-pixel weights ahead; the file equals the inline one byte for byte."""
+    import dataclasses
+    import warnings
+
+    import torch.nn.functional as F
+
+    from vqff_ns.quantize.stages import FrameInput
+
+    scene_dir, _ = synthetic_dir
+    source = PrecomputedFeatures(scene_dir / "images", scene_dir / "features", set_name="gt")
+    info = {"gt": FeatureSetInfo(scales=[float(v) for v in range(source.num_scales)])}
+    config = dataclasses.replace(CONFIG, label_resolution="image", alpha=0.1)
+    half = (source.height // 2, source.width // 2)
+
+    def coarse(i):  # the features at 1/2 of the image's resolution, the image at its own
+        frame = source.frame(i)
+        features = {
+            k: F.avg_pool2d(v.permute(0, 3, 1, 2), 2).permute(0, 2, 3, 1).contiguous() for k, v in frame.features.items()
+        }
+        return FrameInput(frame.name, frame.image, features, frame.camera_to_world)
+
+    class Ahead:
+        def superpixel_input(self, i):
+            return source.superpixel_input(i)[0], half
+
+        def __call__(self, i):
+            return coarse(i)
+
+    inline_path, ahead_path = tmp_path / "inline.vqff", tmp_path / "ahead.vqff"
+    quantize_frames(coarse, len(source), info, config, inline_path, progress=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no "recomputing them in the main thread": the ahead labels were used
+        quantize_frames(Ahead(), len(source), info, config, ahead_path, progress=False, superpixel_workers=2)
+    assert ahead_path.read_bytes() == inline_path.read_bytes()
+    vqff = VQFeatureField.load(ahead_path)
+    assert vqff.image_size == (source.height, source.width) and vqff.feature_map_size == half
+
+
 def test_resume_refuses_a_different_job(synthetic_dir, tmp_path):
     scene_dir, _ = synthetic_dir
     source = PrecomputedFeatures(scene_dir / "images", scene_dir / "features", set_name="gt")

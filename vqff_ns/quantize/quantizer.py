@@ -31,7 +31,7 @@ from vqff_ns.quantize.stages import (
     FrameInput,
     QuantizedBatch,
     QuantizerConfig,
-    frame_partition,
+    frame_partition_ahead,
     global_stage,
     local_stage,
     partition_needs_features,
@@ -77,7 +77,7 @@ def _partition_ahead(
         if given is not None:
             image, size = given
             size = tuple(int(x) for x in size)
-            futures[i] = pool.submit(frame_partition, image, size, config)
+            futures[i] = pool.submit(frame_partition_ahead, image, size, config)
             futures[i].feature_size = size  # what local_stage checks the frame's real maps against
     return futures
 

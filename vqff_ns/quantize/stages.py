@@ -27,7 +27,7 @@ from torch import Tensor
 from vqff_ns.devices import check_device
 from vqff_ns.errors import InputError
 from vqff_ns.quantize.kmeans import KMeansConfig, num_clusters, spherical_kmeans
-from vqff_ns.quantize.local import UpsampleWeights, local_quantize, superpixel_feature_weights
+from vqff_ns.quantize.local import SuperpixelWeights, UpsampleWeights, local_quantize, superpixel_feature_weights
 from vqff_ns.quantize.superpixels import (
     SuperpixelConfig,
     compute_superpixels,
@@ -258,6 +258,19 @@ def frame_partition(
     return compute_superpixels(image, config.superpixels, size=target, guide=guide)
 
 
+def frame_partition_ahead(
+    image: UInt8[ndarray, "H0 W0 3"], size: tuple[int, int], config: QuantizerConfig
+) -> tuple[Int[ndarray, "H W"], int, SuperpixelWeights | None]:
+    """:func:`frame_partition` plus, for label maps finer than the feature maps, their
+    :func:`~vqff_ns.quantize.local.superpixel_feature_weights` (on the CPU): all of a frame's local quantization that
+    needs only its image, for worker threads ahead of its feature maps (``quantizer.quantize_frames``)."""
+    labels, segments = frame_partition(image, size, config)
+    weights = None
+    if tuple(labels.shape) != tuple(size):
+        weights = superpixel_feature_weights(labels, segments, size, config.upsample_weights)
+    return labels, segments, weights
+
+
 def partition_needs_features(config: QuantizerConfig) -> bool:
     """Whether a frame's superpixels depend on its feature maps (feature-aware superpixels), so they cannot be
     computed ahead from the image alone."""
@@ -321,9 +334,9 @@ def local_stage(
 ) -> LocalFrame:
     """Superpixels and local quantization of one frame; afterwards its feature maps can be freed.
 
-    ``partition``: the frame's (labels, segments) being computed elsewhere (:func:`quantize_frames` computes them on
-    worker threads ahead of the frame); its "superpixels" time is then the time spent waiting for them. Labels of
-    another size than the feature maps are recomputed here.
+    ``partition``: the frame's :func:`frame_partition_ahead` (labels, segments, weights) being computed elsewhere
+    (:func:`quantize_frames` computes them on worker threads ahead of the frame); its "superpixels" time is then the
+    time spent waiting for them. Labels of another size than the feature maps are recomputed here.
     """
     size = _check_frame(frame, expected_sets)
     label_size = config.label_size(np.asarray(frame.image).shape[:2], size)
@@ -331,6 +344,7 @@ def local_stage(
     device = torch.device(config.device)
     t = time.perf_counter()
     guide = None
+    weights = None
     if partition_needs_features(config):
         coarsest = next(iter(frame.features.values()))[-1]
         guide = feature_guide(coarsest.to(device), config.superpixels.feature_components)
@@ -338,7 +352,7 @@ def local_stage(
     if partition is None:
         labels, segments = frame_partition(frame.image, size, config, guide)
     else:
-        labels, segments = partition.result()
+        labels, segments, weights = partition.result()
         # The feature-map size the source announced ahead (quantize_frames records it on the future); with labels at
         # the image's resolution a wrong guess changes the weights, not the label shape.
         claimed = tuple(getattr(partition, "feature_size", labels.shape))
@@ -351,12 +365,16 @@ def local_stage(
                 stacklevel=2,
             )
             labels, segments = frame_partition(frame.image, size, config, guide)
+            weights = None
     t_sp = time.perf_counter() - t
     t = time.perf_counter()
     labels_t = torch.from_numpy(labels).to(device)
-    weights = None
-    if tuple(labels.shape) != tuple(size):
-        weights = superpixel_feature_weights(labels, segments, size, config.upsample_weights).to(device)
+    if tuple(labels.shape) == tuple(size):
+        weights = None
+    elif weights is None:
+        weights = superpixel_feature_weights(labels, segments, size, config.upsample_weights)
+    if weights is not None:
+        weights = weights.to(device)
     codebooks = {
         name: local_quantize(feat.to(device), labels_t, segments, weights, deterministic=config.deterministic)
         for name, feat in frame.features.items()
