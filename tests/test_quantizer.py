@@ -184,6 +184,64 @@ def test_superpixels_ahead_at_the_image_resolution_give_the_same_file(synthetic_
     assert vqff.image_size == (source.height, source.width) and vqff.feature_map_size == half
 
 
+def test_superpixels_of_a_frame_overlap_the_next_frames_render(synthetic_dir, tmp_path, monkeypatch):
+    """A source that gives the superpixel image with the features (vqff-lerf's one-pass render): with
+    overlap_superpixels a frame's superpixels run on a worker thread while the next frame renders, and its local
+    stage follows that render; the file is the same byte for byte."""
+    import threading
+
+    from vqff_ns.quantize import quantizer
+
+    scene_dir, _ = synthetic_dir
+    source = PrecomputedFeatures(scene_dir / "images", scene_dir / "features", set_name="gt")
+    info = {"gt": FeatureSetInfo(scales=[float(v) for v in range(source.num_scales)])}
+    inline_path, overlap_path = tmp_path / "inline.vqff", tmp_path / "overlap.vqff"
+    quantize_frames(source.frame, len(source), info, CONFIG, inline_path, progress=False, superpixel_workers=2)
+
+    events, index_of = [], {}
+    rendered = [threading.Event() for _ in range(len(source))]
+    partition, local = quantizer.frame_partition_ahead, quantizer.local_stage
+
+    def slow_partition(image, size, config):
+        events.append(("superpixels", threading.current_thread().name))
+        i = index_of[id(image)]
+        if (i + 1) % CONFIG.batch_size:  # not a batch's last frame: still running until the next frame renders
+            assert rendered[i + 1].wait(timeout=30)
+        return partition(image, size, config)
+
+    def recording_local(frame, *args, **kwargs):
+        events.append(("local", frame.name))
+        return local(frame, *args, **kwargs)
+
+    def render(i):
+        events.append(("frame", source.images[i].stem))
+        frame = source.frame(i)
+        index_of[id(frame.image)] = i
+        rendered[i].set()
+        return frame
+
+    monkeypatch.setattr(quantizer, "frame_partition_ahead", slow_partition)
+    monkeypatch.setattr(quantizer, "local_stage", recording_local)
+    quantize_frames(
+        render, len(source), info, CONFIG, overlap_path, progress=False, superpixel_workers=2, overlap_superpixels=True
+    )
+    assert overlap_path.read_bytes() == inline_path.read_bytes()
+    names = [source.images[i].stem for i in range(len(source))]
+    assert all(thread.startswith("superpixels") for kind, thread in events if kind == "superpixels")
+    steps = [e for e in events if e[0] != "superpixels"]
+    # Batch of 4: frame 0 renders, frame 1 renders, then frame 0's local stage, ...; the batch's last frame at once.
+    assert steps[:8] == [
+        ("frame", names[0]),
+        ("frame", names[1]),
+        ("local", names[0]),
+        ("frame", names[2]),
+        ("local", names[1]),
+        ("frame", names[3]),
+        ("local", names[2]),
+        ("local", names[3]),
+    ]
+
+
 def test_resume_refuses_a_different_job(synthetic_dir, tmp_path):
     scene_dir, _ = synthetic_dir
     source = PrecomputedFeatures(scene_dir / "images", scene_dir / "features", set_name="gt")

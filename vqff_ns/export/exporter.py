@@ -71,6 +71,11 @@ class ExportConfig:
     superpixel_workers: int | None = None
     """Threads computing a batch's superpixels while its feature maps render (None: one per CPU core, up to 16;
     1: one frame at a time, inline). Does not change the file."""
+    overlap_superpixels: bool = True
+    """Where the superpixel image comes out of the same render as the feature maps (the rendered RGB of a one-pass
+    model: vqff-lerf, ``--output-name``), compute a frame's superpixels on those threads while the next frame
+    renders: two frames' maps are held at a time instead of one (turn it off when one frame's maps barely fit in
+    memory). Does not change the file."""
     quantizer: QuantizerConfig = field(default_factory=QuantizerConfig)
     """Local and global quantization."""
     resume: bool = False
@@ -383,6 +388,7 @@ def export_pipeline(
         distributed=ctx,
         superpixel_workers=config.superpixel_workers,
         frame_size=source.frame_size(),
+        overlap_superpixels=config.overlap_superpixels,
     )
     stats = source.stats
     stats.total_s = time.perf_counter() - t

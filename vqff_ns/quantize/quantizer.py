@@ -82,6 +82,20 @@ def _partition_ahead(
     return futures
 
 
+def _partition_from_frame(frame: FrameInput, config: QuantizerConfig, pool: ThreadPoolExecutor) -> Future | None:
+    """Submits the superpixels of a frame the source could not give ahead (e.g. from the RGB of the same render as
+    its features) to ``pool``, so they are computed while the next frame renders; None where they need its
+    features."""
+    if config.local_quantizer != "superpixel" or partition_needs_features(config):
+        return None
+    import skimage.segmentation  # noqa: F401 - loaded here, once, not raced to from the threads
+
+    size = tuple(int(v) for v in next(iter(frame.features.values())).shape[1:3])
+    future = pool.submit(frame_partition_ahead, frame.image, size, config)
+    future.feature_size = size
+    return future
+
+
 def quantize_frames(
     source: FrameSource,
     num_frames: int,
@@ -96,6 +110,7 @@ def quantize_frames(
     distributed: DistributedContext | None = None,
     superpixel_workers: int | None = None,
     frame_size: tuple[int, int] | None = None,
+    overlap_superpixels: bool = False,
 ) -> VQFeatureField | None:
     """Quantizes ``num_frames`` frames from ``source`` batch by batch into ``output`` (resumable).
 
@@ -105,7 +120,10 @@ def quantize_frames(
     frames when the source offers ``superpixel_input`` (see :data:`FrameSource`); None: one per CPU core up to 16,
     1: inline. The result does not depend on it. ``frame_size``: the feature maps' (H, W) when the caller knows it
     ahead, so settings that cannot work at that size are refused before anything is written (every frame is
-    checked anyway).
+    checked anyway). ``overlap_superpixels``: the superpixels of a frame the source does not offer ahead (it gives
+    its superpixel image with its features, e.g. from one render) are computed on the worker threads while the next
+    frame renders, and its local quantization follows that render: two frames' maps exist at a time instead of
+    one. The result does not depend on it either.
 
     Output: ``<output>.parts/`` holds the finished batches and a lock (another writer of the same output gets
     :class:`~vqff_ns.errors.OutputLockedError`); a failed run leaves the finished batches for ``resume`` and
@@ -191,15 +209,29 @@ def quantize_frames(
                     t = time.perf_counter()
                     partitions = _partition_ahead(source, frames, run_config, pool)
                     source_time += time.perf_counter() - t
+                    waiting = None  # (frame, its superpixels on the pool) while the next frame renders
                     for i in frames:
                         t = time.perf_counter()
                         frame = source(i)
                         source_time += time.perf_counter() - t
-                        # Local quantization right away: only one frame's maps exist at a time (memory O(M H W D)).
-                        local_frames.append(
-                            local_stage(frame, run_config, expected_sets=list(sets), partition=partitions.pop(i, None))
-                        )
-                        del frame
+                        partition = partitions.pop(i, None)
+                        if partition is None and overlap_superpixels and pool is not None:
+                            partition = _partition_from_frame(frame, run_config, pool)
+                        if waiting is not None:
+                            waiting_frame, waiting_partition = waiting
+                            local_frames.append(
+                                local_stage(waiting_frame, run_config, list(sets), partition=waiting_partition)
+                            )
+                            del waiting_frame, waiting_partition
+                            waiting = None
+                        if overlap_superpixels and partition is not None and not partition.done() and i != frames[-1]:
+                            waiting = (frame, partition)  # its local stage after the next frame is rendered
+                        else:
+                            # Local quantization right away: one frame's maps exist at a time (memory O(M H W D)).
+                            local_frames.append(
+                                local_stage(frame, run_config, expected_sets=list(sets), partition=partition)
+                            )
+                        del frame, partition
                 finally:
                     drop = getattr(source, "drop_superpixel_inputs", None)
                     if drop is not None:
