@@ -163,7 +163,8 @@ def test_superpixels_ahead_at_the_image_resolution_give_the_same_file(synthetic_
     def coarse(i):  # the features at 1/2 of the image's resolution, the image at its own
         frame = source.frame(i)
         features = {
-            k: F.avg_pool2d(v.permute(0, 3, 1, 2), 2).permute(0, 2, 3, 1).contiguous() for k, v in frame.features.items()
+            k: F.avg_pool2d(v.permute(0, 3, 1, 2), 2).permute(0, 2, 3, 1).contiguous()
+            for k, v in frame.features.items()
         }
         return FrameInput(frame.name, frame.image, features, frame.camera_to_world)
 
