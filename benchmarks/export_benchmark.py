@@ -160,10 +160,12 @@ def bench_run(
     on_export: Callable[[dict], None] | None = None,
     render_path: str | None = None,
     preset: str = "paper",
+    overlap: bool = True,
 ) -> dict:
     """Export and query figures of one run; ``on_export(report)`` gets the export's figures before the (slower)
     query comparison runs, so that they survive a comparison that runs out of time. ``render_path`` sets
-    vqff-lerf's ``feature_render_path`` (None: the run's); ``preset`` is the quantizer preset (``--preset``)."""
+    vqff-lerf's ``feature_render_path`` (None: the run's); ``preset`` is the quantizer preset (``--preset``);
+    ``overlap``: ``ExportConfig.overlap_superpixels``."""
     from vqff_ns.export.exporter import ExportConfig, FieldFrameSource, export_pipeline
     from vqff_ns.quantize.stages import QUANTIZER_PRESETS
     from vqff_ns.query.masks import QueryEngine, masks_for_frames
@@ -175,6 +177,7 @@ def bench_run(
     load_s = time.perf_counter() - t
     render_stats = record_render_stats(pipeline.model, render_path)
     suffix = ("" if render_path is None else f"_{render_path}") + ("" if preset == "paper" else f"_{preset}")
+    suffix += "" if overlap else "_no_overlap"
     output = Path(args.work_dir) / f"{load_config.parent.parent.name}_{load_config.parent.name}{suffix}.vqff"
     output.parent.mkdir(parents=True, exist_ok=True)
     output.unlink(missing_ok=True)
@@ -183,7 +186,13 @@ def bench_run(
     )
     if args.codebook_size is not None:
         quantizer.codebook_size = args.codebook_size
-    config = ExportConfig(load_config=load_config, output=output, downscale=args.downscale, quantizer=quantizer)
+    config = ExportConfig(
+        load_config=load_config,
+        output=output,
+        downscale=args.downscale,
+        quantizer=quantizer,
+        overlap_superpixels=overlap,
+    )
     vqff, stats = export_pipeline(pipeline, config, progress=not args.quiet)
     frames = stats.frames
     source = FieldFrameSource(pipeline, config)  # the export's views and feature sets, for the query comparison
@@ -201,6 +210,7 @@ def bench_run(
         "batch_size": quantizer.batch_size,
         "preset": preset,
         "superpixel_image": config.superpixel_image,
+        "overlap_superpixels": overlap,
         "export_s_per_frame": stats.total_s / frames,
         "stage_s_per_frame": {k: v / frames for k, v in stats.stages.items()},
         "peak_gpu_mb": None if stats.peak_gpu_bytes is None else stats.peak_gpu_bytes / 2**20,
@@ -271,6 +281,14 @@ def bench_run(
     return report
 
 
+def run_label(r: dict) -> str:
+    """The method, with the render path, preset and overlap setting where a benchmark varies them."""
+    extra = [r[k] for k in ("feature_render_path",) if r.get(k)]
+    extra += [r["preset"]] if r.get("preset", "paper") != "paper" else []
+    extra += ["no superpixel overlap"] if r.get("overlap_superpixels") is False else []
+    return r["method"] + (f" ({', '.join(extra)})" if extra else "")
+
+
 def markdown(reports: list[dict], device: str) -> str:
     lines = [f"## ns-vqff export ({device})\n"]
     stages = sorted({k for r in reports for k in r["stage_s_per_frame"]})
@@ -281,13 +299,13 @@ def markdown(reports: list[dict], device: str) -> str:
         size = "x".join(map(str, r["resolution"]))
         per = " | ".join(f"{r['stage_s_per_frame'].get(k, 0.0):.4f}" for k in stages)
         peak = "n/a" if r["peak_gpu_mb"] is None else f"{r['peak_gpu_mb']:.0f}"
-        run = r["method"] + ("" if r.get("preset", "paper") == "paper" else f" ({r['preset']})")
+        run = run_label(r)
         lines.append(f"| {run} | {r['frames']} | {size} | {sets} | {r['export_s_per_frame']:.4f} | {per} | {peak} |")
     lines.append("\n| run | query (VQ-FF) ms, all frames | + masks ms | render + relevancy ms | ratio | same scale |")
     lines.append("|---|---|---|---|---|---|")
     for r in reports:
         q = r["query"]
-        run = r["method"] + ("" if r.get("preset", "paper") == "paper" else f" ({r['preset']})")
+        run = run_label(r)
         lines.append(
             f"| {run} | {q['vqff_ms_all_frames']:.2f} | {q['vqff_with_masks_ms_all_frames']:.2f} | "
             f"{q['render_ms_all_frames']:.0f} | {q['speedup']:.0f}x ({q['speedup_with_masks']:.0f}x with masks) | "
@@ -327,6 +345,14 @@ def main() -> None:
         help="quantizer presets to export with, one export each (issue 18: the export time of 'lossless' vs 'paper'; "
         "the first is the baseline whose query results the others are compared with)",
     )
+    parser.add_argument(
+        "--overlap-superpixels",
+        nargs="+",
+        default=["on"],
+        choices=["on", "off"],
+        help="ExportConfig.overlap_superpixels, one export each (issue 19: a one-pass render's superpixels while the "
+        "next frame renders, vs inline)",
+    )
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args()
     device = torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu"
@@ -341,8 +367,13 @@ def main() -> None:
     comparisons: list[dict] = []
     for c in args.load_config:
         runs = []
-        for render_path, preset in itertools.product(args.feature_render_paths or [None], args.presets):
-            runs.append(bench_run(Path(c), args, on_export=write, render_path=render_path, preset=preset))
+        settings = itertools.product(args.feature_render_paths or [None], args.presets, args.overlap_superpixels)
+        for render_path, preset, overlap in settings:
+            runs.append(
+                bench_run(
+                    Path(c), args, on_export=write, render_path=render_path, preset=preset, overlap=overlap == "on"
+                )
+            )
             reports.append(runs[-1])
             write()
         if len(runs) > 1:  # the first path's export is the baseline of the others' query results

@@ -76,7 +76,8 @@ lerf-export)
 lerf-profile)
     # Issue 19, one call: a time-boxed vqff-lerf run (gpu preset), the profile of its 30-scale render (reference and
     # fused paths, stage timings, torch.profiler tables, tolerance sweep, quality guard vs the float32 render), then
-    # the export with the reference path (the baseline) and the fused one, and their query results compared.
+    # the export with the reference path (the baseline) and the fused one, and their query results compared
+    # (OVERLAPS="on off": each also without the fused render's superpixels overlapping the next frame's render).
     timeout "${LERF_TIMEOUT_S:-240}" python3 benchmarks/lerf_benchmark.py --preset gpu --device cuda --skip-naive \
         --time-budget-s "${LERF_BUDGET_S:-75}" --scene-dir /tmp/lerf_scene --work-dir /tmp/lerf_runs \
         --output "$OUT/lerf_gpu.json" 2>"$OUT/lerf_train.log"
@@ -85,7 +86,8 @@ lerf-profile)
         --output "$OUT/lerf_render_profile.json" --profile-table "$OUT/lerf_render_profile.txt" \
         ${PROFILE_ARGS:-} 2>"$OUT/lerf_profile.log"
     timeout "${EXPORT_TIMEOUT_S:-220}" python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 \
-        --render-frames 4 --feature-render-paths ${RENDER_PATHS:-reference fused} --work-dir /tmp/export_lerf \
+        --render-frames 4 --feature-render-paths ${RENDER_PATHS:-reference fused} \
+        --overlap-superpixels ${OVERLAPS:-on} --work-dir /tmp/export_lerf \
         --output "$OUT/export_lerf_gpu.json" --quiet 2>"$OUT/export_lerf.log"
     tail -3 "$OUT/export_lerf.log"
     # PRESETS=1: also issue 18's export time, --preset lossless vs paper, on the same run at 1/2 resolution.
