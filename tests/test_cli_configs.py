@@ -195,3 +195,33 @@ def test_export_takes_superpixels_from_the_dataset_image_when_labels_live_at_its
     assert ExportConfig(**paths, quantizer=QUANTIZER_PRESETS["lossless"]).superpixel_image == "dataset"
     kept = ExportConfig(**paths, quantizer=QUANTIZER_PRESETS["lossless"], superpixel_image="rendered")
     assert kept.superpixel_image == "rendered"
+
+
+def test_export_flags_reach_the_export_config(monkeypatch):
+    """Every ExportConfig setting the command offers arrives in the config ``ns-vqff export`` runs (a drift guard)."""
+    from vqff_ns.export import exporter
+    from vqff_ns.scripts.vqff import parse_args
+
+    given = {}
+
+    def capture(config, progress, distributed):
+        given["config"] = config
+        raise SystemExit(0)
+
+    monkeypatch.setattr(exporter, "export", capture)
+    flags = [
+        "--no-overlap-superpixels",
+        "--superpixel-workers",
+        "3",
+        "--superpixel-image",
+        "dataset",
+        "--split",
+        "eval",
+    ]
+    command = parse_args(["export", *REQUIRED["export"], "--downscale", "2", *flags])
+    with pytest.raises(SystemExit):
+        command._run(types.SimpleNamespace(is_main=True), command.quantizer)
+    config = given["config"]
+    assert config.overlap_superpixels is False and config.superpixel_workers == 3
+    assert config.superpixel_image == "dataset" and config.split == "eval" and config.downscale == 2.0
+    assert parse_args(["export", *REQUIRED["export"]]).overlap_superpixels is True

@@ -352,6 +352,10 @@ class Export:
     resolution); default: 'dataset' when --label-resolution is 'image' (--preset lossless), else 'rendered'."""
     superpixel_workers: int | None = None
     """Threads computing superpixels while the feature maps render (default: one per CPU core, up to 16; 1: inline)."""
+    overlap_superpixels: bool = True
+    """Where the superpixel image comes out of the features' render (vqff-lerf's rendered RGB), compute a frame's
+    superpixels while the next frame renders; holds two frames' maps instead of one (--no-overlap-superpixels when one
+    barely fits in memory). Does not change the file."""
     preset: PresetFlag = field(default_factory=_PRESET.get)
     quantizer: QuantizerFlags = field(default_factory=default_quantizer)
     resume: bool = False
@@ -396,6 +400,7 @@ class Export:
             output_name=self.output_name,
             superpixel_image=self.superpixel_image,  # type: ignore[arg-type]
             superpixel_workers=self.superpixel_workers,
+            overlap_superpixels=self.overlap_superpixels,
             quantizer=quantizer,
             resume=self.resume,
         )
