@@ -126,13 +126,16 @@ tests)
 lossless)
     # Issue 18 in one call: the export time of --preset lossless vs paper on a short vqff-lerf run (24 frames of
     # 240x320, features rendered at 1/2 = 120x160, 30 scales + DINO), then the ablation at LERF's size.
-    timeout 150 python3 benchmarks/lerf_benchmark.py --preset gpu-export --device cuda --skip-naive \
-        --time-budget-s "${LERF_BUDGET_S:-25}" --scene-dir /tmp/lerf_scene --work-dir /tmp/lerf_runs \
-        --output "$OUT/lerf_gpu_export_run.json" 2>"$OUT/lerf_train.log"
-    cfg=$(find /tmp/lerf_runs/gpu-export -name config.yml | sort | tail -1)
-    [ -n "$cfg" ] && timeout 150 python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 2 \
-        --presets paper lossless --render-frames 2 --repeats 3 --work-dir /tmp/export_presets \
-        --output "$OUT/export_presets_gpu.json" --quiet 2>"$OUT/export_presets.log" | tail -12
+    # ABLATION_ONLY=1: the ablation alone (after `PRESETS=1 ... lerf-profile`, which measured the export time).
+    if [ -z "${ABLATION_ONLY:-}" ]; then
+        timeout 150 python3 benchmarks/lerf_benchmark.py --preset gpu-export --device cuda --skip-naive \
+            --time-budget-s "${LERF_BUDGET_S:-25}" --scene-dir /tmp/lerf_scene --work-dir /tmp/lerf_runs \
+            --output "$OUT/lerf_gpu_export_run.json" 2>"$OUT/lerf_train.log"
+        cfg=$(find /tmp/lerf_runs/gpu-export -name config.yml | sort | tail -1)
+        [ -n "$cfg" ] && timeout 150 python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 2 \
+            --presets paper lossless --render-frames 2 --repeats 3 --work-dir /tmp/export_presets \
+            --output "$OUT/export_presets_gpu.json" --quiet 2>"$OUT/export_presets.log" | tail -12
+    fi
     timeout "${LOSSLESS_TIMEOUT_S:-270}" python3 benchmarks/lossless_benchmark.py --preset gpu --device cuda --quiet \
         --rows ${ROWS:-0 7 9} --workdir /tmp/lossless --output "$OUT/lossless_gpu.json" 2>"$OUT/lossless.log" | tail -30
     (cd "$OUT" && tar cf logs.tar ./*.log && rm -f ./*.log)
