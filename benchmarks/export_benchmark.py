@@ -283,7 +283,7 @@ def bench_run(
 
 def run_label(r: dict) -> str:
     """The method, with the render path, preset and overlap setting where a benchmark varies them."""
-    extra = [r[k] for k in ("feature_render_path",) if r.get(k)]
+    extra = [r["feature_render_path"]] if r.get("feature_render_path") else []
     extra += [r["preset"]] if r.get("preset", "paper") != "paper" else []
     extra += ["no superpixel overlap"] if r.get("overlap_superpixels") is False else []
     return r["method"] + (f" ({', '.join(extra)})" if extra else "")
@@ -381,9 +381,13 @@ def main() -> None:
             device_t = torch.device("cuda" if torch.cuda.is_available() else "cpu")
             for other in runs[1:]:
                 comparison = compare_exports(Path(runs[0]["output"]), Path(other["output"]), data_dir, device_t)
-                baseline = {"baseline": runs[0].get("feature_render_path"), "baseline_preset": runs[0]["preset"]}
+                baseline = {
+                    "baseline": runs[0].get("feature_render_path"),
+                    "baseline_preset": runs[0]["preset"],
+                    "baseline_overlap_superpixels": runs[0]["overlap_superpixels"],
+                }
                 comparisons.append({**baseline, **comparison})
-                reports[-1]["query_vs_baseline_export"] = comparisons[-1]
+                other["query_vs_baseline_export"] = comparisons[-1]
                 write()
     print(markdown(reports, device))
     sys.stdout.flush()

@@ -77,7 +77,8 @@ lerf-profile)
     # Issue 19, one call: a time-boxed vqff-lerf run (gpu preset), the profile of its 30-scale render (reference and
     # fused paths, stage timings, torch.profiler tables, tolerance sweep, quality guard vs the float32 render), then
     # the export with the reference path (the baseline) and the fused one, and their query results compared
-    # (OVERLAPS="on off": each also without the fused render's superpixels overlapping the next frame's render).
+    # (OVERLAPS="on off": each also without the fused render's superpixels overlapping the next frame's render;
+    # twice the exports: raise EXPORT_TIMEOUT_S and lower the others to stay inside the call's 600 s).
     timeout "${LERF_TIMEOUT_S:-240}" python3 benchmarks/lerf_benchmark.py --preset gpu --device cuda --skip-naive \
         --time-budget-s "${LERF_BUDGET_S:-75}" --scene-dir /tmp/lerf_scene --work-dir /tmp/lerf_runs \
         --output "$OUT/lerf_gpu.json" 2>"$OUT/lerf_train.log"

@@ -198,10 +198,15 @@ def test_export_takes_superpixels_from_the_dataset_image_when_labels_live_at_its
 
 
 def test_export_flags_reach_the_export_config(monkeypatch):
-    """Every ExportConfig setting the command offers arrives in the config ``ns-vqff export`` runs (a drift guard)."""
+    """The settings ``ns-vqff export`` offers arrive in the ExportConfig it runs (each checked with a value other than
+    its default), and a new ExportConfig setting needs a flag or a reason here (a drift guard)."""
     from vqff_ns.export import exporter
     from vqff_ns.scripts.vqff import parse_args
 
+    config_fields = {f.name for f in dataclasses.fields(exporter.ExportConfig)}
+    flag_fields = {f.name for f in dataclasses.fields(Export)}
+    # eval_num_rays_per_chunk: a library knob (the command renders with the model's own chunk size).
+    assert config_fields - flag_fields == {"eval_num_rays_per_chunk"}
     given = {}
 
     def capture(config, progress, distributed):
@@ -209,19 +214,15 @@ def test_export_flags_reach_the_export_config(monkeypatch):
         raise SystemExit(0)
 
     monkeypatch.setattr(exporter, "export", capture)
-    flags = [
-        "--no-overlap-superpixels",
-        "--superpixel-workers",
-        "3",
-        "--superpixel-image",
-        "dataset",
-        "--split",
-        "eval",
-    ]
-    command = parse_args(["export", *REQUIRED["export"], "--downscale", "2", *flags])
+    flags = "--no-overlap-superpixels --superpixel-workers 3 --superpixel-image dataset --split eval --downscale 2"
+    flags += " --scales 0.5 1.0 --feature-sets clip --output-name feat --resume --alpha 0.2"
+    command = parse_args(["export", *REQUIRED["export"], *flags.split()])
     with pytest.raises(SystemExit):
         command._run(types.SimpleNamespace(is_main=True), command.quantizer)
     config = given["config"]
     assert config.overlap_superpixels is False and config.superpixel_workers == 3
     assert config.superpixel_image == "dataset" and config.split == "eval" and config.downscale == 2.0
+    assert config.scales == [0.5, 1.0] and config.feature_sets == ["clip"] and config.output_name == "feat"
+    assert config.resume is True and config.quantizer.alpha == 0.2
+    assert str(config.load_config) == "c.yml" and str(config.output) == "o.vqff"
     assert parse_args(["export", *REQUIRED["export"]]).overlap_superpixels is True

@@ -144,19 +144,25 @@ def test_superpixels_ahead_on_threads_give_the_same_file(synthetic_dir, tmp_path
     assert not (tmp_path / "x.vqff.parts").exists()  # refused before anything was written
 
 
-def test_superpixels_ahead_at_the_image_resolution_give_the_same_file(synthetic_dir, tmp_path):
+def _gt_source(scene_dir):
+    source = PrecomputedFeatures(scene_dir / "images", scene_dir / "features", set_name="gt")
+    return source, {"gt": FeatureSetInfo(scales=[float(v) for v in range(source.num_scales)])}
+
+
+def test_superpixels_ahead_at_the_image_resolution_give_the_same_file(synthetic_dir, tmp_path, monkeypatch):
     """Labels finer than the feature maps (the 'lossless' preset): the worker threads compute the labels and their
     feature-pixel weights ahead; the file equals the inline one byte for byte."""
     import dataclasses
+    import threading
     import warnings
 
     import torch.nn.functional as F
 
+    from vqff_ns.quantize import stages
     from vqff_ns.quantize.stages import FrameInput
 
     scene_dir, _ = synthetic_dir
-    source = PrecomputedFeatures(scene_dir / "images", scene_dir / "features", set_name="gt")
-    info = {"gt": FeatureSetInfo(scales=[float(v) for v in range(source.num_scales)])}
+    source, info = _gt_source(scene_dir)
     config = dataclasses.replace(CONFIG, label_resolution="image", alpha=0.1)
     half = (source.height // 2, source.width // 2)
 
@@ -177,61 +183,100 @@ def test_superpixels_ahead_at_the_image_resolution_give_the_same_file(synthetic_
 
     inline_path, ahead_path = tmp_path / "inline.vqff", tmp_path / "ahead.vqff"
     quantize_frames(coarse, len(source), info, config, inline_path, progress=False)
+    threads = []
+    weights = stages.superpixel_feature_weights
+
+    def recording_weights(*args, **kwargs):
+        threads.append(threading.current_thread().name)
+        return weights(*args, **kwargs)
+
+    monkeypatch.setattr(stages, "superpixel_feature_weights", recording_weights)
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # no "recomputing them in the main thread": the ahead labels were used
         quantize_frames(Ahead(), len(source), info, config, ahead_path, progress=False, superpixel_workers=2)
     assert ahead_path.read_bytes() == inline_path.read_bytes()
+    # Once per frame, on the superpixel threads (none recomputed in the main thread).
+    assert len(threads) == len(source) and all(name.startswith("superpixels") for name in threads), threads
     vqff = VQFeatureField.load(ahead_path)
     assert vqff.image_size == (source.height, source.width) and vqff.feature_map_size == half
+
+
+class _OrderRecorder:
+    """Records renders, superpixel partitions (with their thread) and local stages of a quantization. A partition
+    of a frame that is not its batch's last waits until the next frame has been rendered, so that "the superpixels
+    run while the next frame renders" is observable without timing."""
+
+    def __init__(self, source, monkeypatch, offer_ahead: bool):
+        import threading
+
+        from vqff_ns.quantize import quantizer, stages
+
+        self.source, self.events, self.index_of = source, [], {}
+        self.rendered = [threading.Event() for _ in range(len(source))]
+        partition, local = stages.frame_partition, quantizer.local_stage
+
+        def slow_partition(image, size, config, guide=None):
+            self.events.append(("superpixels", threading.current_thread().name))
+            i = self.index_of[id(image)]
+            if (i + 1) % CONFIG.batch_size and not offer_ahead:  # still running when the next frame is rendered
+                assert self.rendered[i + 1].wait(timeout=30)
+            return partition(image, size, config, guide)
+
+        def recording_local(frame, *args, **kwargs):
+            self.events.append(("local", frame.name))
+            return local(frame, *args, **kwargs)
+
+        monkeypatch.setattr(stages, "frame_partition", slow_partition)
+        monkeypatch.setattr(quantizer, "local_stage", recording_local)
+        if offer_ahead:
+            self.superpixel_input = self._superpixel_input
+
+    def _superpixel_input(self, i):
+        image, size = self.source.superpixel_input(i)
+        self.index_of[id(image)] = i
+        return image, size
+
+    def __call__(self, i):
+        self.events.append(("frame", self.source.images[i].stem))
+        frame = self.source.frame(i)
+        self.index_of[id(frame.image)] = i
+        self.rendered[i].set()
+        return frame
+
+    def steps(self):
+        return [e for e in self.events if e[0] != "superpixels"]
+
+    def partition_threads(self):
+        return [thread for kind, thread in self.events if kind == "superpixels"]
 
 
 def test_superpixels_of_a_frame_overlap_the_next_frames_render(synthetic_dir, tmp_path, monkeypatch):
     """A source that gives the superpixel image with the features (vqff-lerf's one-pass render): with
     overlap_superpixels a frame's superpixels run on a worker thread while the next frame renders, and its local
     stage follows that render; the file is the same byte for byte."""
-    import threading
-
-    from vqff_ns.quantize import quantizer
-
     scene_dir, _ = synthetic_dir
-    source = PrecomputedFeatures(scene_dir / "images", scene_dir / "features", set_name="gt")
-    info = {"gt": FeatureSetInfo(scales=[float(v) for v in range(source.num_scales)])}
+    source, info = _gt_source(scene_dir)
     inline_path, overlap_path = tmp_path / "inline.vqff", tmp_path / "overlap.vqff"
     quantize_frames(source.frame, len(source), info, CONFIG, inline_path, progress=False, superpixel_workers=2)
 
-    events, index_of = [], {}
-    rendered = [threading.Event() for _ in range(len(source))]
-    partition, local = quantizer.frame_partition_ahead, quantizer.local_stage
-
-    def slow_partition(image, size, config):
-        events.append(("superpixels", threading.current_thread().name))
-        i = index_of[id(image)]
-        if (i + 1) % CONFIG.batch_size:  # not a batch's last frame: still running until the next frame renders
-            assert rendered[i + 1].wait(timeout=30)
-        return partition(image, size, config)
-
-    def recording_local(frame, *args, **kwargs):
-        events.append(("local", frame.name))
-        return local(frame, *args, **kwargs)
-
-    def render(i):
-        events.append(("frame", source.images[i].stem))
-        frame = source.frame(i)
-        index_of[id(frame.image)] = i
-        rendered[i].set()
-        return frame
-
-    monkeypatch.setattr(quantizer, "frame_partition_ahead", slow_partition)
-    monkeypatch.setattr(quantizer, "local_stage", recording_local)
+    recorder = _OrderRecorder(source, monkeypatch, offer_ahead=False)
     quantize_frames(
-        render, len(source), info, CONFIG, overlap_path, progress=False, superpixel_workers=2, overlap_superpixels=True
+        recorder,
+        len(source),
+        info,
+        CONFIG,
+        overlap_path,
+        progress=False,
+        superpixel_workers=2,
+        overlap_superpixels=True,
     )
     assert overlap_path.read_bytes() == inline_path.read_bytes()
+    # Every frame's superpixels once, on the worker threads (none recomputed in the main thread).
+    threads = recorder.partition_threads()
+    assert len(threads) == len(source) and all(t.startswith("superpixels") for t in threads), threads
     names = [source.images[i].stem for i in range(len(source))]
-    assert all(thread.startswith("superpixels") for kind, thread in events if kind == "superpixels")
-    steps = [e for e in events if e[0] != "superpixels"]
     # Batch of 4: frame 0 renders, frame 1 renders, then frame 0's local stage, ...; the batch's last frame at once.
-    assert steps[:8] == [
+    assert recorder.steps()[:8] == [
         ("frame", names[0]),
         ("frame", names[1]),
         ("local", names[0]),
@@ -241,6 +286,53 @@ def test_superpixels_of_a_frame_overlap_the_next_frames_render(synthetic_dir, tm
         ("local", names[2]),
         ("local", names[3]),
     ]
+
+
+def test_overlap_holds_back_no_frame_whose_superpixels_came_ahead(synthetic_dir, tmp_path, monkeypatch):
+    scene_dir, _ = synthetic_dir
+    source, info = _gt_source(scene_dir)
+    recorder = _OrderRecorder(source, monkeypatch, offer_ahead=True)
+    out = tmp_path / "ahead.vqff"
+    quantize_frames(
+        recorder, len(source), info, CONFIG, out, progress=False, superpixel_workers=2, overlap_superpixels=True
+    )
+    names = [source.images[i].stem for i in range(len(source))]
+    assert recorder.steps() == [step for name in names for step in (("frame", name), ("local", name))]
+    assert all(t.startswith("superpixels") for t in recorder.partition_threads())
+
+
+def test_a_render_error_frees_the_frame_held_for_overlap(synthetic_dir, tmp_path):
+    import gc
+    import weakref
+
+    scene_dir, _ = synthetic_dir
+    source, info = _gt_source(scene_dir)
+    held = []
+
+    class RenderError(Exception):
+        pass
+
+    def render(i):
+        if i == 2:
+            raise RenderError("out of memory")
+        frame = source.frame(i)
+        held.append(weakref.ref(frame.features["gt"]))
+        return frame
+
+    with pytest.raises(RenderError) as error:
+        quantize_frames(
+            render,
+            len(source),
+            info,
+            CONFIG,
+            tmp_path / "x.vqff",
+            progress=False,
+            superpixel_workers=2,
+            overlap_superpixels=True,
+        )
+    gc.collect()
+    # Frame 1 was held for its local stage when frame 2 failed: the error (and its traceback) keeps none of it.
+    assert error.value is not None and len(held) == 2 and all(ref() is None for ref in held)
 
 
 def test_resume_refuses_a_different_job(synthetic_dir, tmp_path):

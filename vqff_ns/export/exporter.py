@@ -75,7 +75,8 @@ class ExportConfig:
     """Where the superpixel image comes out of the same render as the feature maps (the rendered RGB of a one-pass
     model: vqff-lerf, ``--output-name``), compute a frame's superpixels on those threads while the next frame
     renders: two frames' maps are held at a time instead of one (turn it off when one frame's maps barely fit in
-    memory). Does not change the file."""
+    memory). Superpixels offered ahead (a dataset image, a separate RGB render) are not affected, and nothing
+    overlaps with ``superpixel_workers=1``. Does not change the file."""
     quantizer: QuantizerConfig = field(default_factory=QuantizerConfig)
     """Local and global quantization."""
     resume: bool = False

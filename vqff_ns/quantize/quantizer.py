@@ -31,6 +31,7 @@ from vqff_ns.quantize.stages import (
     FrameInput,
     QuantizedBatch,
     QuantizerConfig,
+    check_frame,
     frame_partition_ahead,
     global_stage,
     local_stage,
@@ -61,6 +62,19 @@ def default_superpixel_workers(processes_on_host: int = 1) -> int:
     return max(1, min(16, cores // max(1, processes_on_host)))
 
 
+def _submit_partition(pool: ThreadPoolExecutor, image, size: tuple[int, int], config: QuantizerConfig) -> Future:
+    """Submits :func:`frame_partition_ahead` of one frame to ``pool``; the future carries the feature-map size it was
+    computed for (``feature_size``: what ``local_stage`` checks the frame's real maps against)."""
+    # skimage loads its submodules lazily: import SLIC in the submitting thread (a no-op after the first time) so
+    # that the workers never race to load it.
+    import skimage.segmentation  # noqa: F401
+
+    size = tuple(int(x) for x in size)
+    future = pool.submit(frame_partition_ahead, image, size, config)
+    future.feature_size = size
+    return future
+
+
 def _partition_ahead(
     source: FrameSource, frames: range, config: QuantizerConfig, pool: ThreadPoolExecutor | None
 ) -> dict[int, Future]:
@@ -68,32 +82,24 @@ def _partition_ahead(
     ahead = getattr(source, "superpixel_input", None)
     if pool is None or ahead is None or config.local_quantizer != "superpixel" or partition_needs_features(config):
         return {}
-    # skimage loads its submodules lazily; import SLIC here, once, rather than racing to it from the threads.
-    import skimage.segmentation  # noqa: F401
-
     futures = {}
     for i in frames:
         given = ahead(i)
         if given is not None:
             image, size = given
-            size = tuple(int(x) for x in size)
-            futures[i] = pool.submit(frame_partition_ahead, image, size, config)
-            futures[i].feature_size = size  # what local_stage checks the frame's real maps against
+            futures[i] = _submit_partition(pool, image, size, config)
     return futures
 
 
-def _partition_from_frame(frame: FrameInput, config: QuantizerConfig, pool: ThreadPoolExecutor) -> Future | None:
-    """Submits the superpixels of a frame the source could not give ahead (e.g. from the RGB of the same render as
-    its features) to ``pool``, so they are computed while the next frame renders; None where they need its
-    features."""
+def _partition_from_frame(
+    frame: FrameInput, expected_sets: list[str], config: QuantizerConfig, pool: ThreadPoolExecutor
+) -> Future | None:
+    """Submits the superpixels of a frame the source could not give ahead (its superpixel image came with its
+    features, e.g. from one render) to ``pool``, so that they are computed while the next frame renders; None where
+    they need its features. The frame is checked first (a bad one is refused here, not one render later)."""
     if config.local_quantizer != "superpixel" or partition_needs_features(config):
         return None
-    import skimage.segmentation  # noqa: F401 - loaded here, once, not raced to from the threads
-
-    size = tuple(int(v) for v in next(iter(frame.features.values())).shape[1:3])
-    future = pool.submit(frame_partition_ahead, frame.image, size, config)
-    future.feature_size = size
-    return future
+    return _submit_partition(pool, frame.image, check_frame(frame, expected_sets), config)
 
 
 def quantize_frames(
@@ -114,7 +120,7 @@ def quantize_frames(
 ) -> VQFeatureField | None:
     """Quantizes ``num_frames`` frames from ``source`` batch by batch into ``output`` (resumable).
 
-    Peak memory holds one frame's feature maps plus one batch's local codebooks. ``job`` identifies the run for
+    Peak memory holds one frame's feature maps (two with ``overlap_superpixels``) plus one batch's local codebooks. ``job`` identifies the run for
     resuming (defaults to the config, frame count and feature sets). ``on_batch`` is called after each batch is
     written (e.g. for timing reports). ``superpixel_workers``: threads computing a batch's superpixels ahead of its
     frames when the source offers ``superpixel_input`` (see :data:`FrameSource`); None: one per CPU core up to 16,
@@ -122,8 +128,9 @@ def quantize_frames(
     ahead, so settings that cannot work at that size are refused before anything is written (every frame is
     checked anyway). ``overlap_superpixels``: the superpixels of a frame the source does not offer ahead (it gives
     its superpixel image with its features, e.g. from one render) are computed on the worker threads while the next
-    frame renders, and its local quantization follows that render: two frames' maps exist at a time instead of
-    one. The result does not depend on it either.
+    frame renders, and its local quantization follows that render (a batch's last frame at once): two frames' maps
+    exist at a time instead of one. Frames offered ahead are not held back; without threads
+    (``superpixel_workers=1``) nothing overlaps. The result does not depend on it either.
 
     Output: ``<output>.parts/`` holds the finished batches and a lock (another writer of the same output gets
     :class:`~vqff_ns.errors.OutputLockedError`); a failed run leaves the finished batches for ``resume`` and
@@ -205,34 +212,36 @@ def quantize_frames(
             for index in mine:
                 local_frames, source_time = [], 0.0
                 frames = range(index * b, min(num_frames, (index + 1) * b))
+                partitions: dict[int, Future] = {}
+                waiting: tuple[FrameInput, Future] | None = None  # a frame whose superpixels run while the next renders
                 try:
                     t = time.perf_counter()
                     partitions = _partition_ahead(source, frames, run_config, pool)
                     source_time += time.perf_counter() - t
-                    waiting = None  # (frame, its superpixels on the pool) while the next frame renders
                     for i in frames:
                         t = time.perf_counter()
                         frame = source(i)
                         source_time += time.perf_counter() - t
-                        partition = partitions.pop(i, None)
+                        partition, overlapped = partitions.pop(i, None), None
                         if partition is None and overlap_superpixels and pool is not None:
-                            partition = _partition_from_frame(frame, run_config, pool)
+                            partition = overlapped = _partition_from_frame(frame, list(sets), run_config, pool)
                         if waiting is not None:
-                            waiting_frame, waiting_partition = waiting
-                            local_frames.append(
-                                local_stage(waiting_frame, run_config, list(sets), partition=waiting_partition)
-                            )
-                            del waiting_frame, waiting_partition
+                            held, held_partition = waiting
                             waiting = None
-                        if overlap_superpixels and partition is not None and not partition.done() and i != frames[-1]:
-                            waiting = (frame, partition)  # its local stage after the next frame is rendered
+                            local_frames.append(local_stage(held, run_config, list(sets), partition=held_partition))
+                            del held, held_partition
+                        if overlapped is not None and i != frames[-1]:
+                            waiting = (frame, overlapped)  # its local stage follows the next frame's render
                         else:
-                            # Local quantization right away: one frame's maps exist at a time (memory O(M H W D)).
-                            local_frames.append(
-                                local_stage(frame, run_config, expected_sets=list(sets), partition=partition)
-                            )
-                        del frame, partition
+                            local_frames.append(local_stage(frame, run_config, list(sets), partition=partition))
+                        del frame, partition, overlapped
                 finally:
+                    # After an error mid-batch: free the held frame's maps, drop the superpixels not started yet.
+                    if waiting is not None:
+                        waiting[1].cancel()
+                        waiting = None
+                    for future in partitions.values():
+                        future.cancel()
                     drop = getattr(source, "drop_superpixel_inputs", None)
                     if drop is not None:
                         drop()  # what the source kept for frames it did not get to (an error mid-batch)

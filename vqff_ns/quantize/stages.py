@@ -303,7 +303,7 @@ def _non_finite_error(frame: FrameInput, set_name: str, features: Tensor) -> Inp
     )
 
 
-def _check_frame(frame: FrameInput, expected_sets: Sequence[str] | None) -> tuple[int, int]:
+def check_frame(frame: FrameInput, expected_sets: Sequence[str] | None) -> tuple[int, int]:
     """Validates one frame's feature maps; returns their (H, W)."""
     names = list(frame.features)
     if not names:
@@ -334,11 +334,12 @@ def local_stage(
 ) -> LocalFrame:
     """Superpixels and local quantization of one frame; afterwards its feature maps can be freed.
 
-    ``partition``: the frame's :func:`frame_partition_ahead` (labels, segments, weights) being computed elsewhere
-    (:func:`quantize_frames` computes them on worker threads ahead of the frame); its "superpixels" time is then the
-    time spent waiting for them. Labels of another size than the feature maps are recomputed here.
+    ``partition``: a future of the frame's :func:`frame_partition_ahead` (labels, segments, weights) computed
+    elsewhere (:func:`quantize_frames` runs them on worker threads while frames render); its "superpixels" time is
+    then the time spent waiting for it. If it was computed for another feature-map size than the frame's (the
+    future's ``feature_size``, what the source announced), the partition is recomputed here with a warning.
     """
-    size = _check_frame(frame, expected_sets)
+    size = check_frame(frame, expected_sets)
     label_size = config.label_size(np.asarray(frame.image).shape[:2], size)
     config.check_frame_size(*label_size)
     device = torch.device(config.device)
