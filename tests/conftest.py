@@ -147,7 +147,7 @@ def train(config):
     """Runs a nerfstudio TrainerConfig in-process; returns the path of its config.yml."""
     from vqff_ns.runs import train_in_process
 
-    return train_in_process(config)[1]
+    return train_in_process(config, seed=0)[1]
 
 
 @pytest.fixture(autouse=True)

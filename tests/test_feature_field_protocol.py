@@ -116,7 +116,7 @@ def test_both_vqff_models_satisfy_the_protocol_and_render_through_it():
         assert model.render_feature_sets(camera, {"clip": [0]})[1] is None
         assert model.feature_heads_precision() in (None, "float32")  # CPU: no reduced precision
     assert maps["clip"].shape == (2, 8, 10, 32)
-    assert lerf.one_pass_feature_sets and not langsplat.one_pass_feature_sets
+    assert lerf.one_pass_feature_sets and langsplat.one_pass_feature_sets  # RGB in the same pass as the features
     assert lerf.feature_encoder_spec("dino") is None and lerf.default_feature_scales() == [0.0, 0.5, 1.0, 1.5]
     with pytest.raises(ValueError, match="unknown feature 'sam'"):
         langsplat.render_feature_sets(camera, {"clip": [0], "sam": [0]})

@@ -216,3 +216,38 @@ def test_export_cli_one_line_exit_2(tiny_run, tmp_path, capsys, case):
 def test_errors_are_user_errors():
     assert issubclass(RunLoadError, UserError) and issubclass(RunLoadError, FileNotFoundError)
     assert issubclass(DeviceError, UserError)
+
+
+def test_a_seeded_training_does_not_depend_on_the_generators_state_before_it(tmp_path):
+    """nerfstudio's data managers draw from Python's, numpy's and torch's generators: ``train_in_process(seed=)``
+    seeds all three (as ``ns-train`` does), so a run does not depend on what ran before it in the process (under
+    pytest-xdist, on which tests a worker ran first)."""
+    import random
+    import types
+
+    import nerfstudio.engine.trainer  # noqa: F401 - what a real TrainerConfig has imported (its writer module)
+    import numpy as np
+
+    from vqff_ns.runs import train_in_process
+
+    draws = []
+
+    class Trainer:
+        def setup(self):
+            pass
+
+        def train(self):
+            draws.append((random.random(), float(np.random.rand()), float(torch.rand(1))))
+
+    config = types.SimpleNamespace(
+        set_timestamp=lambda: None,
+        save_config=lambda: None,
+        setup=lambda local_rank, world_size: Trainer(),
+        get_base_dir=lambda: tmp_path,
+    )
+    for state in (1, 2):
+        random.seed(state)
+        np.random.seed(state)
+        torch.manual_seed(state)
+        train_in_process(config, seed=0)
+    assert draws[0] == draws[1]

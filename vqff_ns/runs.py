@@ -22,11 +22,13 @@ nerfstudio is imported only when a run is loaded. Layer 5 (see ``docs/architectu
 from __future__ import annotations
 
 import dataclasses
+import random
 import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
 import torch
 
 from vqff_ns.errors import DeviceError, RunLoadError
@@ -353,7 +355,9 @@ def train_in_process(config, num_threads: int | None = None, seed: int | None = 
     """Trains a nerfstudio ``TrainerConfig`` in this process as ``ns-train`` does (timestamp, ``config.yml``,
     ``Trainer.setup``, ``train``); returns ``(trainer, path of config.yml)``.
 
-    ``seed``: ``torch.manual_seed`` first (None: the caller's RNG state); ``num_threads``: torch CPU threads during
+    ``seed``: Python's, numpy's and torch's generators seeded first, as ``ns-train`` does (None: the caller's RNG
+    state; nerfstudio's data managers draw from all three, so a seeded run does not depend on what ran before it in
+    the process); ``num_threads``: torch CPU threads during
     training (restored after). nerfstudio's writer module keeps process-global event writers and appends one set per
     ``Trainer.setup`` without ever removing them, so in one process a second training would also log into the first
     one's folder (and fail once that folder is gone): they are closed and forgotten after training
@@ -362,6 +366,8 @@ def train_in_process(config, num_threads: int | None = None, seed: int | None = 
     config.set_timestamp()
     config.save_config()
     if seed is not None:
+        random.seed(seed)
+        np.random.seed(seed)
         torch.manual_seed(seed)
     previous = torch.get_num_threads()
     if num_threads:

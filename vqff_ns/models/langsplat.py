@@ -108,9 +108,9 @@ class VQFFLangSplatModel(SplatfactoModel):
 
     config: VQFFLangSplatModelConfig
     num_levels = len(SEMANTIC_LEVELS)
-    one_pass_feature_sets = False
-    """One feature set; its render rasterizes the latents alone, so the export renders the RGB image apart
-    (``FeatureFieldModel``)."""
+    one_pass_feature_sets = True
+    """One feature set, and ``render_feature_sets(..., rgb=True)`` rasterizes the RGB image with its latents (one
+    pass, as training does; ``FeatureFieldModel``)."""
 
     def populate_modules(self) -> None:
         cfg = self.config
@@ -301,6 +301,20 @@ class VQFFLangSplatModel(SplatfactoModel):
         """
         if feature != "clip":
             raise ValueError(f"unknown feature {feature!r}; vqff-langsplat renders 'clip'")
+        return self._render_levels(camera, scales, rgb=False, dtype=dtype, output_device=output_device)[0]
+
+    def _render_levels(
+        self,
+        camera: Cameras,
+        scales: Sequence[float] | Sequence[int],
+        *,
+        rgb: bool,
+        dtype: torch.dtype,
+        output_device: str | torch.device | None,
+    ) -> tuple[Float[Tensor, "M H W D"], Float[Tensor, "H W 3"] | None]:
+        """The CLIP maps at ``scales`` from one rasterization of every level's latents and, with ``rgb``, the RGB
+        image as three more channels of the same rasterization (what ``get_outputs_for_camera(camera)["rgb"]``
+        gives: the background composited). Renders in eval mode (restored after)."""
         levels = _levels(scales, self.num_levels)
         if not isinstance(camera, Cameras):
             raise ValueError(f"camera must be a nerfstudio Cameras, got {type(camera).__name__}")
@@ -311,17 +325,23 @@ class VQFFLangSplatModel(SplatfactoModel):
         was_training = self.training
         self.eval()
         try:
-            result = self._rasterize(camera.to(self.device), rgb=False, render_mode="RGB")
+            result = self._rasterize(camera.to(self.device), rgb=rgb, render_mode="RGB")
             height, width = int(camera.height.item()), int(camera.width.item())
-            out = torch.zeros(
-                len(levels), height, width, self.language_dim, dtype=dtype, device=output_device or self.device
-            )
-            if result is None:
-                return out
-            render = result[0][0].view(height, width, self.num_levels, self.config.latent_dim)
+            device = output_device or self.device
+            out = torch.zeros(len(levels), height, width, self.language_dim, dtype=dtype, device=device)
+            if result is None:  # the crop box holds no Gaussian
+                image = self.get_empty_outputs(width, height, self.background_color)["rgb"].to(device) if rgb else None
+                return out, image
+            render, alpha = result[0][0], result[1][0]
+            image = None
+            if rgb:
+                background = self._get_background_color()
+                image = torch.clamp(render[..., :3] + (1 - alpha) * background, 0.0, 1.0).to(device)
+                render = render[..., 3:]
+            latents = render.reshape(height, width, self.num_levels, self.config.latent_dim)
             for m, level in enumerate(levels):
-                out[m] = self._decode_map(render[:, :, level]).to(out)
-            return out
+                out[m] = self._decode_map(latents[:, :, level]).to(out)
+            return out, image
         finally:
             self.train(was_training)
 
@@ -336,8 +356,8 @@ class VQFFLangSplatModel(SplatfactoModel):
         output_device: str | torch.device | None = None,
     ) -> tuple[dict[str, Float[Tensor, "M H W D"]], Float[Tensor, "H W 3"] | None]:
         """The feature sets of one camera (only ``clip``: :meth:`render_feature_scales`, all its levels from one
-        rasterization) and, with ``rgb``, the RGB image (``get_outputs_for_camera(camera)["rgb"]``, a second
-        rasterization: the export renders it ahead on its superpixel threads instead, ``one_pass_feature_sets``).
+        rasterization) and, with ``rgb``, the RGB image (``get_outputs_for_camera(camera)["rgb"]``) as three more
+        channels of that rasterization (``one_pass_feature_sets``).
 
         Args:
             camera: one camera (``cameras[i : i + 1]``).
@@ -350,19 +370,11 @@ class VQFFLangSplatModel(SplatfactoModel):
         """
         if not sets:
             raise ValueError("no feature set to render; pass e.g. {'clip': model.default_feature_scales()}")
-        maps = {
-            feature: self.render_feature_scales(camera, scales, feature, dtype=dtype, output_device=output_device)
-            for feature, scales in sets.items()
-        }
-        image = None
-        if rgb:
-            was_training = self.training
-            self.eval()
-            try:
-                image = self.get_outputs_for_camera(camera.to(self.device))["rgb"].to(output_device or self.device)
-            finally:
-                self.train(was_training)
-        return maps, image
+        unknown = [name for name in sets if name != "clip"]
+        if unknown:
+            raise ValueError(f"unknown feature {unknown[0]!r}; vqff-langsplat renders 'clip'")
+        maps, image = self._render_levels(camera, sets["clip"], rgb=rgb, dtype=dtype, output_device=output_device)
+        return {"clip": maps}, image
 
     # -- losses and metrics ---------------------------------------------------------------------------------------
 

@@ -35,9 +35,10 @@ class FeatureFieldModel(Protocol):
 
     one_pass_feature_sets: bool
     """True when :meth:`render_feature_sets` renders every set and the RGB image in one pass of the field (vqff-lerf:
-    one sampling pass; :class:`OutputFeatureField`: one ``get_outputs_for_camera``). The export then renders a view
-    with that one call; otherwise it renders each set with :meth:`render_feature_scales` and the RGB image ahead, on
-    the superpixel threads (vqff-langsplat). Either way the maps are the same."""
+    one sampling pass; vqff-langsplat: one rasterization of [RGB | latents]; :class:`OutputFeatureField`: one
+    ``get_outputs_for_camera``). The export then renders a view with that one call (its superpixels overlap the next
+    view's render); otherwise it renders each set with :meth:`render_feature_scales` and the RGB image ahead, on the
+    superpixel threads. Either way the maps are the same."""
 
     @property
     def device(self) -> torch.device:
