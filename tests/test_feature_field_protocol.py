@@ -116,7 +116,17 @@ def test_both_vqff_models_satisfy_the_protocol_and_render_through_it():
         assert model.render_feature_sets(camera, {"clip": [0]})[1] is None
         assert model.feature_heads_precision() in (None, "float32")  # CPU: no reduced precision
     assert maps["clip"].shape == (2, 8, 10, 32)
-    assert lerf.one_pass_feature_sets and langsplat.one_pass_feature_sets  # RGB in the same pass as the features
+    # On the CPU both render the RGB with the features; vqff-langsplat's RGB (three more channels of the latents'
+    # rasterization) is the one get_outputs_for_camera gives, to the uint8 the superpixels see, also with SH colours.
+    assert lerf.one_pass_feature_sets and langsplat.one_pass_feature_sets
+    langsplat.step = 5000
+    langsplat.train()
+    maps, rgb = langsplat.render_feature_sets(camera, {"clip": [0, 1, 2]}, rgb=True)
+    assert langsplat.training  # rendered in eval mode, training mode restored
+    torch.testing.assert_close(maps["clip"], langsplat.render_feature_scales(camera, [0, 1, 2]))
+    langsplat.eval()
+    expected = langsplat.get_outputs_for_camera(camera)["rgb"]
+    assert torch.equal((rgb * 255 + 0.5).to(torch.uint8), (expected * 255 + 0.5).to(torch.uint8))
     assert lerf.feature_encoder_spec("dino") is None and lerf.default_feature_scales() == [0.0, 0.5, 1.0, 1.5]
     with pytest.raises(ValueError, match="unknown feature 'sam'"):
         langsplat.render_feature_sets(camera, {"clip": [0], "sam": [0]})

@@ -289,6 +289,8 @@ def test_superpixels_of_a_frame_overlap_the_next_frames_render(synthetic_dir, tm
 
 
 def test_overlap_holds_back_no_frame_whose_superpixels_came_ahead(synthetic_dir, tmp_path, monkeypatch):
+    """A source offering its superpixel images ahead keeps one frame's maps at a time under overlap_superpixels:
+    each render is followed by its local stage."""
     scene_dir, _ = synthetic_dir
     source, info = _gt_source(scene_dir)
     recorder = _OrderRecorder(source, monkeypatch, offer_ahead=True)
@@ -298,13 +300,23 @@ def test_overlap_holds_back_no_frame_whose_superpixels_came_ahead(synthetic_dir,
     )
     names = [source.images[i].stem for i in range(len(source))]
     assert recorder.steps() == [step for name in names for step in (("frame", name), ("local", name))]
-    assert all(t.startswith("superpixels") for t in recorder.partition_threads())
+    threads = recorder.partition_threads()
+    assert len(threads) == len(source) and all(t.startswith("superpixels") for t in threads), threads
 
 
-def test_a_render_error_frees_the_frame_held_for_overlap(synthetic_dir, tmp_path):
+def test_a_render_error_frees_the_frame_held_for_overlap(synthetic_dir, tmp_path, monkeypatch):
     import gc
     import weakref
 
+    from vqff_ns.quantize import quantizer
+
+    local, quantized = quantizer.local_stage, []
+
+    def recording_local(frame, *args, **kwargs):
+        quantized.append(frame.name)
+        return local(frame, *args, **kwargs)
+
+    monkeypatch.setattr(quantizer, "local_stage", recording_local)
     scene_dir, _ = synthetic_dir
     source, info = _gt_source(scene_dir)
     held = []
@@ -331,8 +343,10 @@ def test_a_render_error_frees_the_frame_held_for_overlap(synthetic_dir, tmp_path
             overlap_superpixels=True,
         )
     gc.collect()
-    # Frame 1 was held for its local stage when frame 2 failed: the error (and its traceback) keeps none of it.
-    assert error.value is not None and len(held) == 2 and all(ref() is None for ref in held)
+    # Frame 1 was held for its local stage (only frame 0's ran) when frame 2 failed: the error and its traceback
+    # keep neither frame's maps.
+    assert quantized == [source.images[0].stem] and len(held) == 2
+    assert error.value is not None and all(ref() is None for ref in held)
 
 
 def test_resume_refuses_a_different_job(synthetic_dir, tmp_path):

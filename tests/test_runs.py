@@ -233,8 +233,8 @@ def test_a_seeded_training_does_not_depend_on_the_generators_state_before_it(tmp
     draws = []
 
     class Trainer:
-        def setup(self):
-            pass
+        def setup(self):  # the data managers draw here too (the seed must come before it)
+            draws.append((random.random(), float(np.random.rand()), float(torch.rand(1))))
 
         def train(self):
             draws.append((random.random(), float(np.random.rand()), float(torch.rand(1))))
@@ -250,4 +250,4 @@ def test_a_seeded_training_does_not_depend_on_the_generators_state_before_it(tmp
         np.random.seed(state)
         torch.manual_seed(state)
         train_in_process(config, seed=0)
-    assert draws[0] == draws[1]
+    assert draws[:2] == draws[2:]

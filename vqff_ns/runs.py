@@ -357,11 +357,10 @@ def train_in_process(config, num_threads: int | None = None, seed: int | None = 
 
     ``seed``: Python's, numpy's and torch's generators seeded first, as ``ns-train`` does (None: the caller's RNG
     state; nerfstudio's data managers draw from all three, so a seeded run does not depend on what ran before it in
-    the process); ``num_threads``: torch CPU threads during
-    training (restored after). nerfstudio's writer module keeps process-global event writers and appends one set per
-    ``Trainer.setup`` without ever removing them, so in one process a second training would also log into the first
-    one's folder (and fail once that folder is gone): they are closed and forgotten after training
-    (:func:`reset_event_writers`).
+    the process); ``num_threads``: torch CPU threads during training (restored after). nerfstudio's writer module
+    keeps process-global event writers and appends one set per ``Trainer.setup`` without ever removing them, so in
+    one process a second training would also log into the first one's folder (and fail once that folder is gone):
+    they are closed and forgotten after training (:func:`reset_event_writers`).
     """
     config.set_timestamp()
     config.save_config()

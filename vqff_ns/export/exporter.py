@@ -10,9 +10,9 @@ The exporter talks to the model only through :class:`vqff_ns.models.protocol.Fea
 
 * feature-field models (``vqff-lerf``, ``vqff-langsplat``) implement it: their ``export_feature_sets()`` are
   rendered at their scales; a model whose ``render_feature_sets`` renders every set and the image in one pass
-  (``one_pass_feature_sets``: vqff-lerf, vqff-langsplat) is rendered with that one call per view (its superpixels
-  computed on the superpixel threads while the next view renders, ``overlap_superpixels``), the others set by set
-  with ``render_feature_scales`` and the RGB image ahead, on the superpixel threads;
+  (``one_pass_feature_sets``: vqff-lerf; vqff-langsplat on the CPU) is rendered with that one call per view (its
+  superpixels computed on the superpixel threads while the next view renders, ``overlap_superpixels``), the others
+  set by set with ``render_feature_scales`` and the RGB image ahead, on the superpixel threads;
 * any other nerfstudio model is read through :class:`~vqff_ns.models.protocol.OutputFeatureField`, by naming the
   output of ``get_outputs_for_camera`` that holds a feature map (``--output-name``), as a single-scale feature set.
 
@@ -74,10 +74,10 @@ class ExportConfig:
     1: one frame at a time, inline). Does not change the file."""
     overlap_superpixels: bool = True
     """Where the superpixel image comes out of the same render as the feature maps (the rendered RGB of a one-pass
-    model: vqff-lerf, vqff-langsplat, ``--output-name``), compute a frame's superpixels on those threads while the next frame
-    renders: two frames' maps are held at a time instead of one (turn it off when one frame's maps barely fit in
-    memory). Superpixels offered ahead (a dataset image, a separate RGB render) are not affected, and nothing
-    overlaps with ``superpixel_workers=1``. Does not change the file."""
+    model: vqff-lerf, vqff-langsplat on the CPU, ``--output-name``), compute a frame's superpixels on those threads
+    while the next frame renders: two frames' maps are held at a time instead of one (turn it off when one frame's
+    maps barely fit in memory). Superpixels offered ahead (a dataset image, a separate RGB render) are not affected,
+    and nothing overlaps with ``superpixel_workers=1``. Does not change the file."""
     quantizer: QuantizerConfig = field(default_factory=QuantizerConfig)
     """Local and global quantization."""
     resume: bool = False
@@ -158,7 +158,8 @@ class FieldFrameSource:
         self.stats = ExportStats()
         self.sets = self._feature_sets()
         self._images: dict[int, UInt8[ndarray, "H W 3"]] = {}  # superpixel images given ahead, until rendered
-        # One render_feature_sets call per view renders every set (and the RGB): vqff-lerf, --output-name.
+        # One render_feature_sets call per view renders every set (and the RGB): vqff-lerf, vqff-langsplat on the
+        # CPU, --output-name.
         self._fused = bool(self.model.one_pass_feature_sets)
 
     # ------------------------------------------------------------------ views
@@ -262,7 +263,7 @@ class FieldFrameSource:
         """Frame i's superpixel image (rendered RGB or the dataset image) and its feature-map size, ahead of its
         feature maps, so the quantizer computes superpixels while they render (``quantize_frames``). None on the
         rendered RGB of a model that renders it with its features (``one_pass_feature_sets``: vqff-lerf,
-        vqff-langsplat, ``--output-name``): there the RGB comes with the features' render."""
+        vqff-langsplat on the CPU, ``--output-name``): there the RGB comes with the features' render."""
         if self._fused and self.config.superpixel_image == "rendered":
             return None
         self._images[i] = self._superpixel_image(i)
@@ -289,7 +290,7 @@ class FieldFrameSource:
         features: dict[str, Tensor] = {}
         image = self._images.pop(i, None)
         if self._fused:
-            # One sampling pass for every set (and the RGB): the stage is "render" as a whole.
+            # One pass of the field for every set (and the RGB): the stage is "render" as a whole.
             t = time.perf_counter()
             want_rgb = image is None and self.config.superpixel_image == "rendered"
             maps, rgb = self.model.render_feature_sets(

@@ -23,8 +23,10 @@ rasterizer; everything else (losses, metrics, densification strategy, checkpoint
 ``super()``. The latents live in ``gauss_params``, so splatfacto's densification (gsplat's DefaultStrategy, which
 splits, duplicates and prunes every entry of ``gauss_params`` with its optimizer state) keeps them in sync.
 
-Export reads the field through :meth:`render_feature_scales` (levels 0, 1, 2) and :meth:`feature_encoder_spec`
-(the model is a :class:`vqff_ns.models.protocol.FeatureFieldModel`).
+Export reads the field through :meth:`render_feature_sets` (levels 0, 1, 2 and the RGB image from one
+rasterization, on the CPU) or :meth:`render_feature_scales` with the RGB image rendered ahead (on CUDA; see
+:attr:`one_pass_feature_sets`), and :meth:`feature_encoder_spec` (the model is a
+:class:`vqff_ns.models.protocol.FeatureFieldModel`).
 """
 
 from __future__ import annotations
@@ -108,9 +110,16 @@ class VQFFLangSplatModel(SplatfactoModel):
 
     config: VQFFLangSplatModelConfig
     num_levels = len(SEMANTIC_LEVELS)
-    one_pass_feature_sets = True
-    """One feature set, and ``render_feature_sets(..., rgb=True)`` rasterizes the RGB image with its latents (one
-    pass, as training does; ``FeatureFieldModel``)."""
+
+    @property
+    def one_pass_feature_sets(self) -> bool:
+        """Whether the export renders a view with one ``render_feature_sets(..., rgb=True)`` call (one rasterization
+        of [RGB | latents], its superpixels overlapping the next view's render) rather than the RGB image ahead, on
+        its own, with the latents after (``FeatureFieldModel``). On the CPU one pass: a rasterization costs as much
+        as SLIC (tiny run, 48x64: export 0.151 vs 0.194 s/frame). On CUDA the RGB ahead: its rasterization is ~5 ms
+        (H100, 256x256) and lets a whole batch's superpixels (~70 ms a frame inline) run on the threads at once,
+        where one pass would let each frame's overlap only the next view's ~8 ms render."""
+        return self.device.type != "cuda"
 
     def populate_modules(self) -> None:
         cfg = self.config
@@ -313,8 +322,8 @@ class VQFFLangSplatModel(SplatfactoModel):
         output_device: str | torch.device | None,
     ) -> tuple[Float[Tensor, "M H W D"], Float[Tensor, "H W 3"] | None]:
         """The CLIP maps at ``scales`` from one rasterization of every level's latents and, with ``rgb``, the RGB
-        image as three more channels of the same rasterization (what ``get_outputs_for_camera(camera)["rgb"]``
-        gives: the background composited). Renders in eval mode (restored after)."""
+        image as three more channels of the same rasterization (what ``get_outputs(camera)["rgb"]`` gives in eval:
+        the background composited, ``crop_box`` honoured). Renders in eval mode (restored after)."""
         levels = _levels(scales, self.num_levels)
         if not isinstance(camera, Cameras):
             raise ValueError(f"camera must be a nerfstudio Cameras, got {type(camera).__name__}")
@@ -356,8 +365,8 @@ class VQFFLangSplatModel(SplatfactoModel):
         output_device: str | torch.device | None = None,
     ) -> tuple[dict[str, Float[Tensor, "M H W D"]], Float[Tensor, "H W 3"] | None]:
         """The feature sets of one camera (only ``clip``: :meth:`render_feature_scales`, all its levels from one
-        rasterization) and, with ``rgb``, the RGB image (``get_outputs_for_camera(camera)["rgb"]``) as three more
-        channels of that rasterization (``one_pass_feature_sets``).
+        rasterization) and, with ``rgb``, the RGB image (``get_outputs(camera)["rgb"]`` in eval, which is
+        ``get_outputs_for_camera(camera)["rgb"]`` without a crop box) as three more channels of that rasterization.
 
         Args:
             camera: one camera (``cameras[i : i + 1]``).

@@ -34,11 +34,12 @@ class FeatureFieldModel(Protocol):
     """
 
     one_pass_feature_sets: bool
-    """True when :meth:`render_feature_sets` renders every set and the RGB image in one pass of the field (vqff-lerf:
-    one sampling pass; vqff-langsplat: one rasterization of [RGB | latents]; :class:`OutputFeatureField`: one
-    ``get_outputs_for_camera``). The export then renders a view with that one call (its superpixels overlap the next
-    view's render); otherwise it renders each set with :meth:`render_feature_scales` and the RGB image ahead, on the
-    superpixel threads. Either way the maps are the same."""
+    """True when the export should render a view with one :meth:`render_feature_sets` call that gives every set
+    and the RGB image (vqff-lerf: one sampling pass; vqff-langsplat on the CPU: one rasterization;
+    :class:`OutputFeatureField`: one ``get_outputs_for_camera``); its superpixels then overlap the next view's render.
+    False: it renders the RGB image ahead, on its own, so that a batch's superpixels run on the threads while each
+    set renders with :meth:`render_feature_scales` (vqff-langsplat on CUDA, where that RGB render is cheap). Either
+    way the maps are the same."""
 
     @property
     def device(self) -> torch.device:

@@ -120,17 +120,17 @@ def quantize_frames(
 ) -> VQFeatureField | None:
     """Quantizes ``num_frames`` frames from ``source`` batch by batch into ``output`` (resumable).
 
-    Peak memory holds one frame's feature maps (two with ``overlap_superpixels``) plus one batch's local codebooks. ``job`` identifies the run for
-    resuming (defaults to the config, frame count and feature sets). ``on_batch`` is called after each batch is
-    written (e.g. for timing reports). ``superpixel_workers``: threads computing a batch's superpixels ahead of its
-    frames when the source offers ``superpixel_input`` (see :data:`FrameSource`); None: one per CPU core up to 16,
-    1: inline. The result does not depend on it. ``frame_size``: the feature maps' (H, W) when the caller knows it
-    ahead, so settings that cannot work at that size are refused before anything is written (every frame is
-    checked anyway). ``overlap_superpixels``: the superpixels of a frame the source does not offer ahead (it gives
+    Peak memory holds one frame's feature maps (two with ``overlap_superpixels``) plus one batch's local codebooks.
+    ``job`` identifies the run for resuming (defaults to the config, frame count and feature sets). ``on_batch`` is
+    called after each batch is written (e.g. for timing reports). ``superpixel_workers``: threads computing a batch's
+    superpixels ahead of its frames when the source offers ``superpixel_input`` (see :data:`FrameSource`); None: one per
+    CPU core up to 16, 1: inline. The result does not depend on it. ``frame_size``: the feature maps' (H, W) when the
+    caller knows it ahead, so settings that cannot work at that size are refused before anything is written (every frame
+    is checked anyway). ``overlap_superpixels``: the superpixels of a frame the source does not offer ahead (it gives
     its superpixel image with its features, e.g. from one render) are computed on the worker threads while the next
-    frame renders, and its local quantization follows that render (a batch's last frame at once): two frames' maps
-    exist at a time instead of one. Frames offered ahead are not held back; without threads
-    (``superpixel_workers=1``) nothing overlaps. The result does not depend on it either.
+    frame renders, and its local quantization follows that render (a batch's last frame at once): two frames' maps exist
+    at a time instead of one. Frames offered ahead are not held back; without threads (``superpixel_workers=1``) nothing
+    overlaps. The result does not depend on it either.
 
     Output: ``<output>.parts/`` holds the finished batches and a lock (another writer of the same output gets
     :class:`~vqff_ns.errors.OutputLockedError`); a failed run leaves the finished batches for ``resume`` and
@@ -236,7 +236,7 @@ def quantize_frames(
                             local_frames.append(local_stage(frame, run_config, list(sets), partition=partition))
                         del frame, partition, overlapped
                 finally:
-                    # After an error mid-batch: free the held frame's maps, drop the superpixels not started yet.
+                    # After a render error mid-batch: free the held frame's maps, drop the superpixels not started.
                     if waiting is not None:
                         waiting[1].cancel()
                         waiting = None

@@ -353,7 +353,7 @@ class Export:
     superpixel_workers: int | None = None
     """Threads computing superpixels while the feature maps render (default: one per CPU core, up to 16; 1: inline)."""
     overlap_superpixels: bool = True
-    """Where the superpixel image comes out of the features' render (vqff-lerf's, vqff-langsplat's RGB), compute a frame's
+    """Where the superpixel image comes out of the features' render (vqff-lerf's rendered RGB), compute a frame's
     superpixels while the next frame renders (needs --superpixel-workers > 1); holds two frames' maps instead of one
     (--no-overlap-superpixels when one barely fits in memory). Does not change the file."""
     preset: PresetFlag = field(default_factory=_PRESET.get)
