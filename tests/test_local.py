@@ -80,9 +80,8 @@ def _brute_force_fine(feats, labels, s, mode):
     unit = torch.nn.functional.normalize(torch.from_numpy(feats), dim=-1)  # [M, h, w, D]
     big = labels.shape
     if mode == "area":
-        rows = np.minimum(np.arange(big[0]) * feats.shape[1] // big[0], feats.shape[1] - 1)
-        cols = np.minimum(np.arange(big[1]) * feats.shape[2] // big[1], feats.shape[2] - 1)
-        up = unit[:, rows][:, :, cols]
+        up = torch.nn.functional.interpolate(unit.permute(0, 3, 1, 2), size=big, mode="nearest-exact")
+        up = up.permute(0, 2, 3, 1)
     else:
         up = torch.nn.functional.interpolate(unit.permute(0, 3, 1, 2), size=big, mode="bilinear", align_corners=False)
         up = up.permute(0, 2, 3, 1)

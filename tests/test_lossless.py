@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from vqff_ns.eval.masks import upsample_mask
 from vqff_ns.eval.metrics import mask_iou
 from vqff_ns.quantize.quantizer import FeatureSetInfo, FrameInput, quantize_frames
 from vqff_ns.quantize.stages import QUANTIZER_PRESETS
@@ -27,13 +28,6 @@ benchmark come much closer."""
 GAIN_FLOOR = 0.25
 """Least accepted IoU gain of the lossless preset over the paper preset (scene negatives). Measured +0.374 (paper 0.430:
 1/4-resolution superpixels cannot follow objects this small)."""
-
-
-def _upsample(mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    h, w = mask.shape
-    rows = np.arange(size[0]) * h // size[0]
-    cols = np.arange(size[1]) * w // size[1]
-    return mask[rows[:, None], cols[None, :]]
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +49,7 @@ def _ious(scene: PanScene, masks_of) -> float:
         for i, mask in enumerate(per_frame):
             gt = scene.instance_ids(i) == k
             if gt.sum() >= 20 * 16:
-                out.append(mask_iou(_upsample(mask, gt.shape), gt))
+                out.append(mask_iou(upsample_mask(mask, gt.shape), gt))
     return float(np.mean(out))
 
 

@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from vqff_ns.eval.metrics import mask_iou
+from vqff_ns.quantize.local import nearest_cells
 
 if TYPE_CHECKING:
     from vqff_ns.eval.config import EvalConfig
@@ -18,12 +19,13 @@ if TYPE_CHECKING:
 
 
 def upsample_mask(mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """Nearest upsampling of a mask to (H, W): each pixel takes the cell its centre falls in."""
+    """Nearest upsampling of a mask to (H, W): each pixel takes the cell its centre falls in (torch's
+    'nearest-exact'; the same cells as the quantizer's 'area' weights)."""
     h, w = mask.shape
     if (h, w) == tuple(size):
         return mask
-    rows = np.minimum(np.arange(size[0]) * h // size[0], h - 1)
-    cols = np.minimum(np.arange(size[1]) * w // size[1], w - 1)
+    rows = nearest_cells(size[0], h)
+    cols = nearest_cells(size[1], w)
     return mask[rows[:, None], cols[None, :]]
 
 

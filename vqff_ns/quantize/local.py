@@ -63,6 +63,13 @@ class SuperpixelWeights:
         )
 
 
+def nearest_cells(size_out: int, size_in: int) -> np.ndarray:
+    """Per output index along one axis, the input cell its centre falls in: ``floor((i + 1/2) size_in / size_out)``
+    (torch's 'nearest-exact'; for an integer ratio also ``i * size_in // size_out``, torch's 'nearest')."""
+    out = np.arange(size_out, dtype=np.int64)
+    return np.minimum(((2 * out + 1) * size_in) // (2 * size_out), size_in - 1)
+
+
 def _axis_weights(size_out: int, size_in: int, mode: UpsampleWeights) -> tuple[np.ndarray, np.ndarray]:
     """Per output index along one axis: the input indices [out, 2] and their weights [out, 2].
 
@@ -71,7 +78,7 @@ def _axis_weights(size_out: int, size_in: int, mode: UpsampleWeights) -> tuple[n
     """
     out = np.arange(size_out, dtype=np.float64)
     if mode == "area":
-        idx = np.minimum((out * size_in) // size_out, size_in - 1).astype(np.int64)
+        idx = nearest_cells(size_out, size_in)
         return np.stack([idx, idx], 1), np.stack([np.ones(size_out), np.zeros(size_out)], 1)
     if mode != "bilinear":
         raise ValueError(f"unknown upsampling weights {mode!r}; use 'area' or 'bilinear'")
