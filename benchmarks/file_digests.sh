@@ -40,5 +40,9 @@ for m in lerf langsplat; do
   vq export --load-config "$cfg" --output "$out/e_$m.vqff" --downscale 2 --n-superpixels 96 --batch-size 4 \
     --device cpu --superpixel-workers 1
 done
+# The lossless preset: label maps at the dataset images' resolution, twice the features' (the weighted local path).
+cfg=$(ls "$data"/runs_lerf/synthetic/*/*/config.yml | head -1)
+vq export --load-config "$cfg" --output "$out/e_lerf_lossless.vqff" --preset lossless --downscale 2 --n-superpixels 96 \
+  --batch-size 4 --device cpu --superpixel-workers 1
 vq synth --output-dir "$out/synth" --num-frames 4
 (cd "$out" && find . -type f | sort | xargs sha256sum)

@@ -41,6 +41,7 @@ import torch
 from vqff_ns.eval.masks import upsample_mask
 from vqff_ns.eval.metrics import generic_negatives, mask_iou
 from vqff_ns.io import write_atomic
+from vqff_ns.quantize.kmeans import KMeansConfig
 from vqff_ns.quantize.local import decoded_cosine, superpixel_feature_weights
 from vqff_ns.quantize.quantizer import FeatureSetInfo, FrameInput, QuantizerConfig, quantize_frames
 from vqff_ns.quantize.stages import QUANTIZER_PRESETS
@@ -94,6 +95,8 @@ def rows(n: int) -> dict[str, QuantizerConfig]:
         f"image res., {2 * n} superpixels, alpha 0.025 (the lossless preset)": _replace(image, 2 * n, alpha=0.025),
         "lossless + feature-aware SLIC (3 PCA comps)": _replace(image, 2 * n, alpha=0.025, feature_components=3),
         f"1/2 image res., {2 * n} superpixels, alpha 0.025": _replace(image, 2 * n, alpha=0.025, label_downscale=2),
+        "lossless, k-means|| seeding": _replace(image, 2 * n, alpha=0.025, kmeans=KMeansConfig(init="kmeans||")),
+        "paper, k-means|| seeding": _replace(paper, n, kmeans=KMeansConfig(init="kmeans||")),
     }
 
 

@@ -151,3 +151,91 @@ def test_cuda_matches_cpu_objective_and_is_deterministic():
     assert torch.equal(gpu.assignments, gpu2.assignments)
     # Compare objectives, not raw indices (seeding draws differ across devices, ties flip).
     assert torch.allclose(cpu.objective, gpu.objective.cpu(), atol=0.01)
+
+
+# ---------------------------------------------------------------------- k-means|| seeding
+def test_kmeans_parallel_recovers_separated_clusters_through_its_own_path(monkeypatch):
+    from vqff_ns.quantize import kmeans
+
+    calls = []
+    greedy = kmeans._seed_kmeanspp
+
+    def recording(x, k, generator, weights=None):
+        calls.append((x.shape[1], weights is not None))
+        return greedy(x, k, generator, weights)
+
+    monkeypatch.setattr(kmeans, "_seed_kmeanspp", recording)
+    x, truth, _ = clustered(n=2000)
+    result = spherical_kmeans(x, 10, KMeansConfig(init="kmeans||"))
+    # One greedy pass over the weighted candidates (about rounds x oversampling x K of them), not over the points.
+    assert len(calls) == 1 and calls[0][1] and 10 <= calls[0][0] < 2000 // 4
+    for gi in range(3):
+        assert purity(result.assignments[gi], truth[gi], 10) > 0.98
+    assert (result.objective > 0.95).all()
+    again = spherical_kmeans(x, 10, KMeansConfig(init="kmeans||"))
+    assert torch.equal(result.codebook, again.codebook)  # deterministic under the seed
+    other = spherical_kmeans(x, 10, KMeansConfig(init="kmeans||", seed=1, max_iters=0))
+    assert not torch.equal(spherical_kmeans(x, 10, KMeansConfig(init="kmeans||", max_iters=0)).codebook, other.codebook)
+
+
+def test_kmeans_parallel_is_on_par_with_kmeanspp_on_overlapping_clusters():
+    x, _, _ = clustered(groups=2, k=60, n=3000, d=16, noise=0.5, seed=5)
+    plus = spherical_kmeans(x, 40, KMeansConfig(init="kmeans++")).objective
+    parallel = spherical_kmeans(x, 40, KMeansConfig(init="kmeans||")).objective
+    assert torch.allclose(parallel, plus, atol=0.01)
+
+
+def test_kmeans_parallel_falls_back_to_greedy_where_it_would_not_be_smaller():
+    # n below 2 x the expected candidates: the same draws and centres as k-means++.
+    x, _, _ = clustered(n=100)
+    plus = spherical_kmeans(x, 10, KMeansConfig(init="kmeans++"))
+    parallel = spherical_kmeans(x, 10, KMeansConfig(init="kmeans||"))
+    assert torch.equal(plus.codebook, parallel.codebook)
+    # Fewer distinct points than K over many copies: the rounds find too few candidates -> greedy, no empty cluster.
+    dup = normalize(torch.randn(1, 5, 8, generator=torch.Generator().manual_seed(1))).repeat(1, 400, 1)
+    result = spherical_kmeans(dup, 5, KMeansConfig(init="kmeans||", parallel_oversampling=0.2))
+    assert len(torch.unique(result.assignments)) == 5
+    assert torch.allclose(result.objective, torch.ones(1), atol=1e-5)
+
+
+def test_weighted_greedy_seeding_never_draws_a_point_of_weight_zero():
+    from vqff_ns.quantize.kmeans import _seed_kmeanspp
+
+    g = torch.Generator().manual_seed(0)
+    heavy = normalize(torch.randn(2, 6, 8, generator=g))
+    outliers = normalize(torch.randn(2, 30, 8, generator=g))  # far more numerous, and weightless
+    x = torch.cat([heavy, outliers], dim=1)
+    weights = torch.cat([torch.full((2, 6), 5.0), torch.zeros(2, 30)], dim=1)
+    for seed in range(5):
+        centres = _seed_kmeanspp(x, 6, torch.Generator().manual_seed(seed), weights=weights)
+        # Each centre is one of the weighted points, and all 6 of them are picked (distance 0 once chosen).
+        match = (torch.cdist(centres, heavy) < 1e-6).sum(dim=2)
+        assert torch.equal(match, torch.ones(2, 6, dtype=torch.long))
+
+
+def test_kmeans_parallel_settings_are_checked_and_recorded_only_where_used():
+    from vqff_ns.quantize.stages import QuantizerConfig, quantizer_config_from_dict
+
+    for bad in ({"parallel_rounds": 0}, {"parallel_rounds": 1.5}, {"parallel_oversampling": 0.0}):
+        with pytest.raises(ValueError, match="parallel"):
+            KMeansConfig(init="kmeans||", **bad)
+    with pytest.raises(ValueError, match="kmeans\\|\\|"):
+        KMeansConfig(init="kmeans+")  # type: ignore[arg-type]
+    # The paper preset's files record no k-means|| settings (the same bytes as before they existed)...
+    assert "parallel_rounds" not in QuantizerConfig().to_dict()["kmeans"]
+    # ...while a k-means|| file records them and reads back the same config.
+    config = QuantizerConfig(kmeans=KMeansConfig(init="kmeans||", parallel_rounds=3, parallel_oversampling=0.5))
+    recorded = config.to_dict()
+    assert recorded["kmeans"]["parallel_rounds"] == 3 and recorded["kmeans"]["parallel_oversampling"] == 0.5
+    assert quantizer_config_from_dict(recorded) == config
+    assert quantizer_config_from_dict(QuantizerConfig().to_dict()) == QuantizerConfig()
+
+
+@pytest.mark.gpu
+def test_kmeans_parallel_on_cuda_matches_cpu_objective_and_is_deterministic():
+    x, _, _ = clustered(groups=4, n=4000, k=30)
+    config = KMeansConfig(init="kmeans||")
+    cpu = spherical_kmeans(x, 30, config)
+    gpu, gpu2 = (spherical_kmeans(x.cuda(), 30, config) for _ in range(2))
+    assert torch.equal(gpu.assignments, gpu2.assignments)
+    assert torch.allclose(cpu.objective, gpu.objective.cpu(), atol=0.01)

@@ -167,3 +167,24 @@ def test_cuda_fine_labels_are_deterministic_and_match_cpu():
         fast = local_quantize(feats.cuda(), labels.cuda(), 700, weights, deterministic=False).cpu()
         torch.testing.assert_close(fast, runs[0], atol=1e-5, rtol=1e-5)
     assert not torch.are_deterministic_algorithms_enabled()
+
+
+@pytest.mark.parametrize("mode", ["area", "bilinear"])
+def test_fine_labels_sparse_matmul_gives_the_bits_of_the_weighted_gather(mode):
+    """The CPU path's CSR matmul sums each superpixel's entries in their order, as the gather + index_add_ it
+    replaced did (the same files for finer label maps); the fidelity's algebra (sum_s c_s . (A f)_s) agrees with the
+    per-entry sum to rounding."""
+    from vqff_ns.quantize.local import decoded_cosine, normalize, superpixel_feature_weights
+
+    rng = np.random.default_rng(7)
+    feats = torch.from_numpy(rng.normal(size=(3, 12, 16, 24)).astype(np.float32))
+    labels = (np.arange(48)[:, None] // 5) * 11 + (np.arange(64)[None] // 6)  # blocks that straddle feature pixels
+    s = int(labels.max()) + 1
+    weights = superpixel_feature_weights(labels, s, (12, 16), mode)
+    flat = normalize(feats.reshape(3, -1, 24))
+    gathered = flat[:, weights.pixels] * weights.weights[None, :, None]
+    reference = normalize(torch.zeros(3, s, 24).index_add_(1, weights.segments, gathered))
+    ours = local_quantize(feats, torch.from_numpy(labels), s, weights)
+    assert torch.equal(ours, reference)
+    per_entry = (ours[:, weights.segments] * flat[:, weights.pixels]).sum(-1) @ weights.weights / labels.size
+    torch.testing.assert_close(decoded_cosine(feats, ours, torch.from_numpy(labels), weights), per_entry)

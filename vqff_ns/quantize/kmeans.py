@@ -3,8 +3,9 @@
 Global quantization clusters the pooled local codebooks of a batch of frames, separately per scale. All scales of
 a batch pool the same number of vectors (superpixels are shared across scales), so the M problems run as one
 batched problem ``[G, n, D]``: assignment is a chunked batched matmul (memory stays bounded), the centre update is
-a scatter on CPU and a one-hot matmul on CUDA (deterministic, unlike float atomics). k-means++ seeding, empty
-clusters re-seeded with the worst-fit points, deterministic under a seed on a given device.
+a scatter on CPU and a one-hot matmul on CUDA (deterministic, unlike float atomics). Greedy k-means++ seeding (or
+k-means||, for large pooled sets), empty clusters re-seeded with the worst-fit points, deterministic under a seed
+on a given device.
 
 Shaped like faiss / vector-quantize-pytorch: config apart from fitted state, ``fit(x) -> objective``,
 ``encode(x) -> indices``, ``decode(indices) -> vectors``.
@@ -34,8 +35,14 @@ class KMeansConfig:
     tol: Annotated[float, tyro.conf.arg(name="kmeans-tol")] = 1e-5
     """Stop when no group's mean cosine similarity improves by more than this between iterations (both backends;
     faiss stops each group on its own)."""
-    init: Annotated[Literal["kmeans++", "random"], tyro.conf.arg(name="kmeans-init")] = "kmeans++"
-    """Seeding: greedy k-means++ (D^2 sampling on cosine distance) or k distinct random points."""
+    init: Annotated[Literal["kmeans++", "kmeans||", "random"], tyro.conf.arg(name="kmeans-init")] = "kmeans++"
+    """Seeding: greedy k-means++ (D^2 sampling on cosine distance; K sequential passes over all points), 'kmeans||'
+    (scalable k-means++, Bahmani et al. 2012: a few rounds of oversampling by D^2, then greedy k-means++ over the
+    weighted candidates; far fewer passes over the points, for large pooled sets) or k distinct random points."""
+    parallel_rounds: Annotated[int, tyro.conf.arg(name="kmeans-parallel-rounds")] = 5
+    """'kmeans||': rounds of oversampling."""
+    parallel_oversampling: Annotated[float, tyro.conf.arg(name="kmeans-parallel-oversampling")] = 1.0
+    """'kmeans||': expected candidates drawn per round, as a multiple of K (about rounds x this x K in all)."""
     seed: Annotated[int, tyro.conf.arg(name="kmeans-seed", aliases=("--seed",))] = 0
     """Seed of the sampling generator; results are deterministic for a seed on a given device."""
     max_block_elements: Annotated[int, tyro.conf.arg(name="kmeans-max-block-elements")] = 1 << 25
@@ -50,8 +57,21 @@ class KMeansConfig:
             raise InputError(f"k-means tol must be a finite number >= 0, got {self.tol!r}")
         if self.max_block_elements < 1:
             raise InputError(f"k-means max_block_elements must be >= 1, got {self.max_block_elements!r}")
-        if self.init not in ("kmeans++", "random"):
-            raise InputError(f"unknown k-means init {self.init!r}; use 'kmeans++' or 'random'")
+        if self.init not in ("kmeans++", "kmeans||", "random"):
+            raise InputError(f"unknown k-means init {self.init!r}; use 'kmeans++', 'kmeans||' or 'random'")
+        if (
+            isinstance(self.parallel_rounds, bool)
+            or not isinstance(self.parallel_rounds, int)
+            or self.parallel_rounds < 1
+        ):
+            raise InputError(
+                f"k-means parallel_rounds (--kmeans-parallel-rounds) must be an integer >= 1, got {self.parallel_rounds!r}"
+            )
+        if not math.isfinite(self.parallel_oversampling) or self.parallel_oversampling <= 0:
+            raise InputError(
+                "k-means parallel_oversampling (--kmeans-parallel-oversampling) must be a finite number > 0, "
+                f"got {self.parallel_oversampling!r}"
+            )
         if self.backend not in ("torch", "faiss"):
             raise InputError(f"unknown k-means backend {self.backend!r}; use 'torch' or 'faiss'")
 
@@ -122,28 +142,95 @@ def _centre_sums(
     return sums, counts
 
 
-def _seed_kmeanspp(x: Float[Tensor, "G n D"], k: int, generator: torch.Generator) -> Float[Tensor, "G K D"]:
+def _seed_kmeanspp(
+    x: Float[Tensor, "G n D"], k: int, generator: torch.Generator, weights: Float[Tensor, "G n"] | None = None
+) -> Float[Tensor, "G K D"]:
     """Greedy k-means++ (as scikit-learn): each step draws 2 + log(k) candidates by D^2 sampling and keeps the one
     that lowers the potential most. Plain k-means++ often merges clusters when within-cluster spread is not tiny;
-    the extra candidates cost almost nothing since each step is one memory-bound [n, D] x [D, L] product."""
+    the extra candidates cost almost nothing since each step is one memory-bound [n, D] x [D, L] product.
+
+    ``weights`` (k-means||'s candidates: the points each one stands for) weigh the sampling and the potential; a
+    point of weight 0 is never drawn unless every weighted point coincides with a centre. None: all weigh 1 (the
+    unweighted computation, unchanged)."""
     g, n, d = x.shape
     trials = 2 + int(math.log(k)) if k > 1 else 1
     centres = torch.empty(g, k, d, dtype=x.dtype, device=x.device)
     groups = torch.arange(g, device=x.device)
-    first = torch.randint(n, (g,), generator=generator, device=x.device)
+    if weights is None:
+        first = torch.randint(n, (g,), generator=generator, device=x.device)
+    else:
+        first = torch.multinomial(weights, 1, generator=generator)[:, 0]
     centres[:, 0] = x[groups, first]
     # Cosine distance; proportional to squared Euclidean distance on the sphere, so this is D^2 sampling.
     dist = (1.0 - torch.bmm(x, centres[:, :1].transpose(1, 2))[..., 0]).clamp_min_(0.0)
     for j in range(1, k):
         # The tiny floor keeps multinomial defined when every point coincides with a centre.
-        picks = torch.multinomial(dist + 1e-12, trials, replacement=True, generator=generator)  # [G, L]
+        mass = dist if weights is None else dist * weights
+        picks = torch.multinomial(mass + 1e-12, trials, replacement=True, generator=generator)  # [G, L]
         candidates = x[groups[:, None], picks]  # [G, L, D]
         cand_dist = (1.0 - torch.bmm(x, candidates.transpose(1, 2))).clamp_min_(0.0)  # [G, n, L]
         new_dist = torch.minimum(dist[..., None], cand_dist)
-        best = new_dist.sum(dim=1).argmin(dim=1)  # [G]
+        potential = new_dist if weights is None else new_dist * weights[..., None]
+        best = potential.sum(dim=1).argmin(dim=1)  # [G]
         centres[:, j] = candidates[groups, best]
         dist = new_dist[groups, :, best]
     return centres
+
+
+def _seed_parallel(
+    x: Float[Tensor, "G n D"], k: int, generator: torch.Generator, config: KMeansConfig
+) -> Float[Tensor, "G K D"]:
+    """k-means|| (Bahmani et al., *Scalable K-Means++*, 2012), batched over groups: one uniform first candidate,
+    then ``parallel_rounds`` rounds that each keep every point independently with probability
+    ``min(1, l * d(x) / sum d)`` (l = ``parallel_oversampling`` x K, d the cosine distance to the nearest candidate so
+    far); each candidate is weighted by the points nearest to it, and greedy k-means++ over the weighted candidates
+    picks the K seeds. Each round is one [n, D] x [D, ~l] product per group (compute-bound, chunked) instead of the
+    ~l memory-bound passes of k-means++, so seeding costs about ``rounds x oversampling`` Lloyd assignments plus a
+    greedy k-means++ over ~``rounds x oversampling x K`` points. Falls back to greedy k-means++ over all points when
+    that would not be smaller (n below ~2x the expected candidates) or a group draws fewer than K candidates (e.g.
+    fewer than K distinct points)."""
+    g, n, d = x.shape
+    ell = config.parallel_oversampling * k
+    if n < 2 * (1 + config.parallel_rounds * ell):
+        return _seed_kmeanspp(x, k, generator)
+    device = x.device
+    groups = torch.arange(g, device=device)
+    first = torch.randint(n, (g,), generator=generator, device=device)
+    picked = [first[:, None]]  # per round: candidate indices [G, P] (padded with -1)
+    dist = (1.0 - torch.bmm(x, x[groups, first][:, :, None])[..., 0]).clamp_min_(0.0)  # [G, n]
+    nearest = torch.zeros(g, n, dtype=torch.long, device=device)  # column of the nearest candidate
+    columns = 1
+    rows = _rows_per_block(g, max(1, int(2 * ell)), n, config.max_block_elements)
+    for _ in range(config.parallel_rounds):
+        potential = dist.sum(dim=1, keepdim=True)  # [G, 1]
+        keep = torch.rand(g, n, generator=generator, device=device) * potential < ell * dist  # p = l d / sum d
+        counts = keep.sum(dim=1)
+        width = int(counts.max())
+        if width == 0:
+            break
+        # The kept indices of each group, ascending, padded with -1 to the widest group.
+        order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, :width]
+        valid = torch.arange(width, device=device)[None] < counts[:, None]
+        idx = torch.where(valid, order, -1)
+        cands_t = x[groups[:, None], idx.clamp_min(0)].transpose(1, 2)  # [G, D, P]
+        pad = ~valid[:, None, :]
+        for start in range(0, n, rows):
+            sims = torch.bmm(x[:, start : start + rows], cands_t).masked_fill_(pad, -math.inf)
+            best, arg = sims.max(dim=2)
+            new = (1.0 - best).clamp_min_(0.0)
+            closer = new < dist[:, start : start + rows]
+            dist[:, start : start + rows] = torch.where(closer, new, dist[:, start : start + rows])
+            nearest[:, start : start + rows] = torch.where(closer, arg + columns, nearest[:, start : start + rows])
+        picked.append(idx)
+        columns += width
+    indices = torch.cat(picked, dim=1)  # [G, C]
+    real = indices >= 0
+    if int(real.sum(dim=1).min()) < k:
+        return _seed_kmeanspp(x, k, generator)
+    weights = torch.zeros(g, columns, dtype=x.dtype, device=device)
+    weights.scatter_add_(1, nearest, torch.ones_like(dist))
+    candidates = x[groups[:, None], indices.clamp_min(0)]  # pads: a copy of point 0 with weight 0
+    return _seed_kmeanspp(candidates, k, generator, weights=weights.masked_fill_(~real, 0.0))
 
 
 def _seed_random(x: Float[Tensor, "G n D"], k: int, generator: torch.Generator) -> Float[Tensor, "G K D"]:
@@ -244,7 +331,12 @@ def spherical_kmeans(x: Float[Tensor, "G n D"], k: int, config: KMeansConfig | N
 
     generator = torch.Generator(device=x.device)
     generator.manual_seed(config.seed)
-    centres = _seed_kmeanspp(x, k, generator) if config.init == "kmeans++" else _seed_random(x, k, generator)
+    if config.init == "kmeans++":
+        centres = _seed_kmeanspp(x, k, generator)
+    elif config.init == "kmeans||":
+        centres = _seed_parallel(x, k, generator, config)
+    else:
+        centres = _seed_random(x, k, generator)
     if config.backend == "faiss":
         centres, iterations = _fit_faiss(x, k, config, centres)
         indices, best = assign(x, centres, block)

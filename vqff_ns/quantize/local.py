@@ -14,6 +14,7 @@ materializing the upsampled maps.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import Literal
 
@@ -52,6 +53,21 @@ class SuperpixelWeights:
     """Value of each entry: label-map pixels ('area') or summed bilinear weights ('bilinear')."""
     num_segments: int
     feature_size: tuple[int, int]
+
+    def csr(self, device: torch.device | str | None = None) -> Tensor:
+        """``A`` as a sparse CSR tensor [S, h*w] (the entries are sorted by superpixel, then pixel: CSR's order)."""
+        segments = self.segments.to(device) if device is not None else self.segments
+        rows = torch.zeros(self.num_segments + 1, dtype=torch.long, device=segments.device)
+        rows[1:] = torch.cumsum(torch.bincount(segments, minlength=self.num_segments), 0)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
+            return torch.sparse_csr_tensor(
+                rows,
+                self.pixels.to(segments.device),
+                self.weights.to(segments.device),
+                (self.num_segments, self.feature_size[0] * self.feature_size[1]),
+                check_invariants=False,
+            )
 
     def to(self, device: torch.device | str) -> SuperpixelWeights:
         return SuperpixelWeights(
@@ -188,6 +204,11 @@ def local_quantize(
         else:
             dense[segments, pixels] = values
         return normalize(torch.matmul(dense, flat))
+    if pixels is not None and device.type == "cpu":
+        # A sparse matmul per scale: ~10x faster than gathering the weighted feature rows, and the same bits (each
+        # superpixel's row is summed in the entries' order, as index_add_ does).
+        a = weights.csr(device)
+        return normalize(torch.stack([a @ flat[i] for i in range(m)]))
     sums = torch.zeros(m, num_segments, d, dtype=flat.dtype, device=device)
     if pixels is None:
         sums.index_add_(1, segments, flat)
@@ -222,10 +243,7 @@ def decoded_cosine(
             raise ValueError(f"labels {tuple(labels.shape)} differ from the maps' {(h, w)}: pass their weights")
         seg = labels.reshape(-1).to(flat.device).long()
         return (torch.gather(codes, 1, seg[None, :, None].expand(m, -1, d)) * flat).sum(-1).mean(1)
-    seg, pix, val = (t.to(flat.device) for t in (weights.segments, weights.pixels, weights.weights))
-    total = torch.zeros(m, dtype=flat.dtype, device=flat.device)
-    step = max(1, _MAX_GATHER_ELEMENTS // max(1, seg.numel() * d))
-    for start in range(0, m, step):
-        dots = (codes[start : start + step, seg] * flat[start : start + step, pix]).sum(-1)  # [m', E]
-        total[start : start + step] = (dots * val).sum(-1)
+    # sum_{(s, j)} A[s, j] (c_s . f_j) = sum_s c_s . (A f)_s: one sparse matmul per scale, no [E, D] gather.
+    a = weights.csr(flat.device)
+    total = torch.stack([(codes[i] * (a @ flat[i])).sum() for i in range(m)])
     return total / float(labels.numel())

@@ -143,6 +143,9 @@ class QuantizerConfig:
         for key, legacy in _LEGACY_SUPERPIXEL_VALUES.items():
             if data["superpixels"].get(key) == legacy:
                 del data["superpixels"][key]
+        if data["kmeans"]["init"] != "kmeans||":  # k-means||'s own settings, recorded where they are used
+            for key in _KMEANS_PARALLEL_KEYS:
+                del data["kmeans"][key]
         return data
 
 
@@ -154,6 +157,7 @@ _LEGACY_VALUES: dict[str, Any] = {
 }
 """QuantizerConfig fields newer than the paper preset, with the value that reproduces the files made before them."""
 _LEGACY_SUPERPIXEL_VALUES: dict[str, Any] = {"feature_components": 0, "feature_weight": 10.0}
+_KMEANS_PARALLEL_KEYS = ("parallel_rounds", "parallel_oversampling")
 
 
 def quantizer_config_from_dict(data: dict[str, Any] | None, device: str | None = None) -> QuantizerConfig:
