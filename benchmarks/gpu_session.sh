@@ -138,7 +138,7 @@ lossless)
             --output "$OUT/export_presets_gpu.json" --quiet 2>"$OUT/export_presets.log" | tail -12
     fi
     timeout "${LOSSLESS_TIMEOUT_S:-270}" python3 benchmarks/lossless_benchmark.py --preset gpu --device cuda --quiet \
-        --rows ${ROWS:-0 7 9} --workdir /tmp/lossless --output "$OUT/lossless_gpu.json" 2>"$OUT/lossless.log" | tail -30
+        --rows ${ROWS:-0 10 7 9} --workdir /tmp/lossless --output "$OUT/lossless_gpu.json" 2>"$OUT/lossless.log" | tail -30
     (cd "$OUT" && tar cf logs.tar ./*.log && rm -f ./*.log)
     ;;
 grounding)

@@ -66,7 +66,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "feature_dim": 512,
         "n_superpixels": 1024,
         # Rows of ROWS run by default (the 8-minute budget on an H100; --rows all runs every row).
-        "rows": [0, 1, 3, 5, 7, 8, 9],
+        "rows": [0, 1, 3, 5, 7, 8, 9, 10],
     },
 }
 
@@ -92,10 +92,10 @@ def rows(n: int) -> dict[str, QuantizerConfig]:
         "image res., bilinear weights": _replace(image, n, upsample_weights="bilinear"),
         "1/2 image res., area weights": _replace(image, n, label_downscale=2),
         "image res. + feature-aware SLIC (3 PCA comps)": _replace(image, n, feature_components=3),
-        f"image res., {2 * n} superpixels, alpha 0.025 (the lossless preset)": _replace(image, 2 * n, alpha=0.025),
+        f"image res., {2 * n} superpixels, alpha 0.025 (k-means++)": _replace(image, 2 * n, alpha=0.025),
         "lossless + feature-aware SLIC (3 PCA comps)": _replace(image, 2 * n, alpha=0.025, feature_components=3),
         f"1/2 image res., {2 * n} superpixels, alpha 0.025": _replace(image, 2 * n, alpha=0.025, label_downscale=2),
-        "lossless, k-means|| seeding": _replace(image, 2 * n, alpha=0.025, kmeans=KMeansConfig(init="kmeans||")),
+        "the lossless preset (row 7 with k-means|| seeding)": _replace(QUANTIZER_PRESETS["lossless"], 2 * n),
         "paper, k-means|| seeding": _replace(paper, n, kmeans=KMeansConfig(init="kmeans||")),
     }
 

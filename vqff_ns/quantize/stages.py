@@ -45,9 +45,9 @@ class QuantizerConfig:
     """Local + global quantization settings. The defaults are the paper's exact settings (superpixels at the feature
     maps' resolution, 1024 of them, compactness 5, alpha 0.05). ``QUANTIZER_PRESETS['lossless']`` is the measured best
     of the lossless ablation (issue 18, ``benchmarks/lossless_benchmark.py``): superpixels at the image's resolution,
-    2048 of them (compactness 20), alpha 0.025 (the paper's codebook size for twice its superpixels); it is not the
-    default until it is measured at LERF's size on a GPU and ``ns-vqff export`` hands the quantizer full-resolution
-    images."""
+    2048 of them (compactness 20), alpha 0.025 (the paper's codebook size for twice its superpixels), k-means||
+    seeding (the same masks and fidelity as k-means++ there, a quarter less quantization time on the CPU); it is not
+    the default until its export time is measured at LERF's size on a GPU (issue 18)."""
 
     superpixels: SuperpixelConfig = field(default_factory=SuperpixelConfig)
     """Superpixel partition of each frame (local quantization regions). At the image's resolution SLIC needs a
@@ -588,7 +588,10 @@ def assemble(
 
 def _lossless_preset() -> QuantizerConfig:
     return QuantizerConfig(
-        superpixels=SuperpixelConfig(n_superpixels=2048, compactness=20.0), alpha=0.025, label_resolution="image"
+        superpixels=SuperpixelConfig(n_superpixels=2048, compactness=20.0),
+        alpha=0.025,
+        label_resolution="image",
+        kmeans=KMeansConfig(init="kmeans||"),
     )
 
 
@@ -599,5 +602,6 @@ QUANTIZER_PRESETS: dict[str, QuantizerConfig] = {
 """Named quantizer settings (copy one with ``dataclasses.replace`` before changing it). 'paper' (the defaults): the
 paper's exact settings (superpixels at the feature maps' resolution, 1024 of them, compactness 5, alpha 0.05,
 k-means++ with 30 Lloyd iterations), which reproduce its files byte for byte; 'lossless': superpixels at the image's
-resolution, 2048 at compactness 20, alpha 0.025: masks within 0.02 IoU of the uncompressed maps at the paper's
-codebook size on the CPU ablation (``benchmarks/lossless_benchmark.py``; images at 2x the feature maps)."""
+resolution, 2048 at compactness 20, alpha 0.025, k-means|| seeding: masks within 0.02 IoU of the uncompressed maps
+at the paper's codebook size on the CPU ablation (``benchmarks/lossless_benchmark.py``; LERF's per-frame sizes, images
+at 4x the feature maps)."""

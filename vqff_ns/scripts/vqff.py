@@ -157,8 +157,8 @@ PresetFlag = Annotated[
     tyro.conf.arg(
         help="Quantizer settings the flags below start from: 'paper' (the paper's exact settings: superpixels at the "
         "feature maps' resolution, 1024, compactness 5, alpha 0.05) or 'lossless' (superpixels at the image's "
-        "resolution, 2048, compactness 20, alpha 0.025: masks within 0.02 IoU of the uncompressed maps in the lossless "
-        "benchmark). Read before the other flags, which override single values of it."
+        "resolution, 2048, compactness 20, alpha 0.025, k-means|| seeding: masks within 0.02 IoU of the uncompressed "
+        "maps in the lossless benchmark). Read before the other flags, which override single values of it."
     ),
 ]
 """``--preset`` as ``quantize`` and ``export`` take it (:func:`parse_args` applies it)."""
