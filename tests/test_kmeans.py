@@ -155,20 +155,11 @@ def test_cuda_matches_cpu_objective_and_is_deterministic():
 
 # ---------------------------------------------------------------------- k-means|| seeding
 def test_kmeans_parallel_recovers_separated_clusters_through_its_own_path(monkeypatch):
-    from vqff_ns.quantize import kmeans
-
-    calls = []
-    greedy = kmeans._seed_kmeanspp
-
-    def recording(x, k, generator, weights=None):
-        calls.append((x.shape[1], weights is not None))
-        return greedy(x, k, generator, weights)
-
-    monkeypatch.setattr(kmeans, "_seed_kmeanspp", recording)
+    calls = _record_greedy_calls(monkeypatch)
     x, truth, _ = clustered(n=2000)
     result = spherical_kmeans(x, 10, KMeansConfig(init="kmeans||"))
     # One greedy pass over the weighted candidates (about rounds x oversampling x K of them), not over the points.
-    assert len(calls) == 1 and calls[0][1] and 10 <= calls[0][0] < 2000 // 4
+    assert len(calls) == 1 and calls[0][0] == 3 and calls[0][2] and 10 <= calls[0][1] < 2000 // 4
     for gi in range(3):
         assert purity(result.assignments[gi], truth[gi], 10) > 0.98
     assert (result.objective > 0.95).all()
@@ -185,17 +176,39 @@ def test_kmeans_parallel_is_on_par_with_kmeanspp_on_overlapping_clusters():
     assert torch.allclose(parallel, plus, atol=0.01)
 
 
-def test_kmeans_parallel_falls_back_to_greedy_where_it_would_not_be_smaller():
+def _record_greedy_calls(monkeypatch) -> list[tuple[int, int, bool]]:
+    """Records (groups, points, weighted) of each greedy k-means++ call."""
+    from vqff_ns.quantize import kmeans
+
+    calls, greedy = [], kmeans._seed_kmeanspp
+
+    def recording(x, k, generator, weights=None):
+        calls.append((x.shape[0], x.shape[1], weights is not None))
+        return greedy(x, k, generator, weights)
+
+    monkeypatch.setattr(kmeans, "_seed_kmeanspp", recording)
+    return calls
+
+
+def test_kmeans_parallel_falls_back_to_greedy_where_it_would_not_be_smaller(monkeypatch):
     # n below 2 x the expected candidates: the same draws and centres as k-means++.
     x, _, _ = clustered(n=100)
     plus = spherical_kmeans(x, 10, KMeansConfig(init="kmeans++"))
+    calls = _record_greedy_calls(monkeypatch)
     parallel = spherical_kmeans(x, 10, KMeansConfig(init="kmeans||"))
-    assert torch.equal(plus.codebook, parallel.codebook)
-    # Fewer distinct points than K over many copies: the rounds find too few candidates -> greedy, no empty cluster.
-    dup = normalize(torch.randn(1, 5, 8, generator=torch.Generator().manual_seed(1))).repeat(1, 400, 1)
-    result = spherical_kmeans(dup, 5, KMeansConfig(init="kmeans||", parallel_oversampling=0.2))
-    assert len(torch.unique(result.assignments)) == 5
-    assert torch.allclose(result.objective, torch.ones(1), atol=1e-5)
+    assert calls == [(3, 100, False)] and torch.equal(plus.codebook, parallel.codebook)
+    # A group of 5 distinct points (400 copies each) beside a normal one, K = 8: the rounds find at most 5 weighted
+    # candidates there, so that group alone is seeded by greedy k-means++ over its points; no empty cluster remains.
+    calls.clear()
+    gen = torch.Generator().manual_seed(1)
+    dup = normalize(torch.randn(1, 5, 8, generator=gen)).repeat(1, 400, 1)
+    x2 = torch.cat([normalize(torch.randn(1, 2000, 8, generator=gen)), dup])
+    result = spherical_kmeans(x2, 8, KMeansConfig(init="kmeans||"))
+    weighted, plain = [c for c in calls if c[2]], [c for c in calls if not c[2]]
+    assert plain == [(1, 2000, False)]  # the duplicated group, over its points
+    assert len(weighted) == 1 and weighted[0][0] == 1 and weighted[0][1] < 2000 // 4  # the other, its candidates
+    assert len(torch.unique(result.assignments[1])) == 5  # 5 distinct points: 5 centres used, 3 empty re-seeded ones
+    assert result.objective[1] == pytest.approx(1.0, abs=1e-5)
 
 
 def test_weighted_greedy_seeding_never_draws_a_point_of_weight_zero():

@@ -80,8 +80,10 @@ def _brute_force_fine(feats, labels, s, mode):
     unit = torch.nn.functional.normalize(torch.from_numpy(feats), dim=-1)  # [M, h, w, D]
     big = labels.shape
     if mode == "area":
-        up = torch.nn.functional.interpolate(unit.permute(0, 3, 1, 2), size=big, mode="nearest-exact")
-        up = up.permute(0, 2, 3, 1)
+        # The feature pixel each label pixel's centre falls in: floor((i + 1/2) h / H), in integers.
+        rows = ((2 * np.arange(big[0]) + 1) * feats.shape[1]) // (2 * big[0])
+        cols = ((2 * np.arange(big[1]) + 1) * feats.shape[2]) // (2 * big[1])
+        up = unit[:, rows][:, :, cols]
     else:
         up = torch.nn.functional.interpolate(unit.permute(0, 3, 1, 2), size=big, mode="bilinear", align_corners=False)
         up = up.permute(0, 2, 3, 1)

@@ -22,9 +22,9 @@ from vqff_ns.vqff import VQFeatureField
 
 N_SUPERPIXELS = 128  # 40x56 feature pixels: ~17 per superpixel, the paper's density (1024 on 120x160)
 GAP_FLOOR = -0.065
-"""Lowest accepted IoU gap of the lossless preset to the uncompressed maps (scene negatives). Measured -0.041 (uncompressed
-0.850, lossless 0.809; 0.804 with k-means++ seeding) on this 6-frame scene whose objects span only 3-5 feature pixels; the LERF-size scenes of the
-benchmark come much closer."""
+"""Lowest accepted IoU gap of the lossless preset to the uncompressed maps (scene negatives). Measured -0.041
+(uncompressed 0.850, lossless 0.809; 0.804 with k-means++ seeding) on this 6-frame scene whose objects span only 3-5
+feature pixels; the LERF-size scenes of the benchmark come much closer."""
 GAIN_FLOOR = 0.25
 """Least accepted IoU gain of the lossless preset over the paper preset (scene negatives). Measured +0.379 (paper 0.430:
 1/4-resolution superpixels cannot follow objects this small)."""

@@ -76,11 +76,14 @@ def _vqff_pixels_to_feature_grid(accumulator: LocalizationAccumulator, vqff) -> 
     its max-relevancy pixels mapped onto that grid (the feature pixel each lies in)."""
     if vqff.feature_size is None:
         return
+    from vqff_ns.quantize.local import nearest_cells
+
     (h, w), (big_h, big_w) = vqff.feature_size, vqff.image_size
+    rows, cols = nearest_cells(big_h, h), nearest_cells(big_w, w)  # the quantizer's 'area' rule
     for q in accumulator.queries:
         if "vqff" in q.pixels:
             r, c = q.pixels["vqff"]
-            q.pixels["vqff"] = (r * h // big_h, c * w // big_w)
+            q.pixels["vqff"] = (int(rows[r]), int(cols[c]))
 
 
 def _decoded_cosines(vqff, i: int, set_name: str, original: torch.Tensor, device) -> list[float]:

@@ -42,7 +42,8 @@ class KMeansConfig:
     parallel_rounds: Annotated[int, tyro.conf.arg(name="kmeans-parallel-rounds")] = 5
     """'kmeans||': rounds of oversampling."""
     parallel_oversampling: Annotated[float, tyro.conf.arg(name="kmeans-parallel-oversampling")] = 1.0
-    """'kmeans||': expected candidates drawn per round, as a multiple of K (about rounds x this x K in all)."""
+    """'kmeans||': candidates drawn per round, as a multiple of K (expected; fewer where a point's probability
+    saturates at 1), so at most about rounds x this x K in all."""
     seed: Annotated[int, tyro.conf.arg(name="kmeans-seed", aliases=("--seed",))] = 0
     """Seed of the sampling generator; results are deterministic for a seed on a given device."""
     max_block_elements: Annotated[int, tyro.conf.arg(name="kmeans-max-block-elements")] = 1 << 25
@@ -65,7 +66,8 @@ class KMeansConfig:
             or self.parallel_rounds < 1
         ):
             raise InputError(
-                f"k-means parallel_rounds (--kmeans-parallel-rounds) must be an integer >= 1, got {self.parallel_rounds!r}"
+                "k-means parallel_rounds (--kmeans-parallel-rounds) must be an integer >= 1, "
+                f"got {self.parallel_rounds!r}"
             )
         if not math.isfinite(self.parallel_oversampling) or self.parallel_oversampling <= 0:
             raise InputError(
@@ -150,8 +152,8 @@ def _seed_kmeanspp(
     the extra candidates cost almost nothing since each step is one memory-bound [n, D] x [D, L] product.
 
     ``weights`` (k-means||'s candidates: the points each one stands for) weigh the sampling and the potential; a
-    point of weight 0 is never drawn unless every weighted point coincides with a centre. None: all weigh 1 (the
-    unweighted computation, unchanged)."""
+    point of weight 0 is drawn only through the 1e-12 floor, i.e. once every weighted point coincides with a centre.
+    None: all weigh 1 (the unweighted computation, unchanged)."""
     g, n, d = x.shape
     trials = 2 + int(math.log(k)) if k > 1 else 1
     centres = torch.empty(g, k, d, dtype=x.dtype, device=x.device)
@@ -184,11 +186,11 @@ def _seed_parallel(
     then ``parallel_rounds`` rounds that each keep every point independently with probability
     ``min(1, l * d(x) / sum d)`` (l = ``parallel_oversampling`` x K, d the cosine distance to the nearest candidate so
     far); each candidate is weighted by the points nearest to it, and greedy k-means++ over the weighted candidates
-    picks the K seeds. Each round is one [n, D] x [D, ~l] product per group (compute-bound, chunked) instead of the
-    ~l memory-bound passes of k-means++, so seeding costs about ``rounds x oversampling`` Lloyd assignments plus a
-    greedy k-means++ over ~``rounds x oversampling x K`` points. Falls back to greedy k-means++ over all points when
-    that would not be smaller (n below ~2x the expected candidates) or a group draws fewer than K candidates (e.g.
-    fewer than K distinct points)."""
+    picks the K seeds. Each round is one [n, D] x [D, <= ~l] product per group (compute-bound, chunked) instead of
+    the ~l memory-bound passes of k-means++, so seeding costs about ``rounds x oversampling`` Lloyd assignments plus a
+    greedy k-means++ over at most ~``rounds x oversampling x K`` points. Falls back to greedy k-means++ over all points
+    when that would not be smaller (n below ~2x the expected candidates); a group left with fewer than K weighted
+    candidates (fewer than K distinct points) is seeded by greedy k-means++ over its own points."""
     g, n, d = x.shape
     ell = config.parallel_oversampling * k
     if n < 2 * (1 + config.parallel_rounds * ell):
@@ -200,7 +202,6 @@ def _seed_parallel(
     dist = (1.0 - torch.bmm(x, x[groups, first][:, :, None])[..., 0]).clamp_min_(0.0)  # [G, n]
     nearest = torch.zeros(g, n, dtype=torch.long, device=device)  # column of the nearest candidate
     columns = 1
-    rows = _rows_per_block(g, max(1, int(2 * ell)), n, config.max_block_elements)
     for _ in range(config.parallel_rounds):
         potential = dist.sum(dim=1, keepdim=True)  # [G, 1]
         keep = torch.rand(g, n, generator=generator, device=device) * potential < ell * dist  # p = l d / sum d
@@ -208,12 +209,13 @@ def _seed_parallel(
         width = int(counts.max())
         if width == 0:
             break
-        # The kept indices of each group, ascending, padded with -1 to the widest group.
+        # The kept indices of each group, ascending, padded with -1 to the widest group; a pad is never nearest.
         order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, :width]
         valid = torch.arange(width, device=device)[None] < counts[:, None]
         idx = torch.where(valid, order, -1)
         cands_t = x[groups[:, None], idx.clamp_min(0)].transpose(1, 2)  # [G, D, P]
         pad = ~valid[:, None, :]
+        rows = _rows_per_block(g, width, n, config.max_block_elements)
         for start in range(0, n, rows):
             sims = torch.bmm(x[:, start : start + rows], cands_t).masked_fill_(pad, -math.inf)
             best, arg = sims.max(dim=2)
@@ -224,13 +226,17 @@ def _seed_parallel(
         picked.append(idx)
         columns += width
     indices = torch.cat(picked, dim=1)  # [G, C]
-    real = indices >= 0
-    if int(real.sum(dim=1).min()) < k:
-        return _seed_kmeanspp(x, k, generator)
-    weights = torch.zeros(g, columns, dtype=x.dtype, device=device)
-    weights.scatter_add_(1, nearest, torch.ones_like(dist))
-    candidates = x[groups[:, None], indices.clamp_min(0)]  # pads: a copy of point 0 with weight 0
-    return _seed_kmeanspp(candidates, k, generator, weights=weights.masked_fill_(~real, 0.0))
+    counts = torch.zeros(g, columns, dtype=torch.long, device=device)  # integer counts: exact on CUDA too
+    counts.scatter_add_(1, nearest, torch.ones_like(nearest))
+    candidates = x[groups[:, None], indices.clamp_min(0)]  # pads: a copy of point 0, weight 0
+    short = (counts > 0).sum(dim=1) < k  # a positive weight marks a distinct candidate
+    if not bool(short.any()):
+        return _seed_kmeanspp(candidates, k, generator, weights=counts.to(x.dtype))
+    centres = torch.empty(g, k, d, dtype=x.dtype, device=device)
+    if not bool(short.all()):
+        centres[~short] = _seed_kmeanspp(candidates[~short], k, generator, weights=counts[~short].to(x.dtype))
+    centres[short] = _seed_kmeanspp(x[short], k, generator)
+    return centres
 
 
 def _seed_random(x: Float[Tensor, "G n D"], k: int, generator: torch.Generator) -> Float[Tensor, "G K D"]:

@@ -2,7 +2,8 @@
 
 ``c_{s_k} = sum_{f_j in s_k} f_j / || sum_{f_j in s_k} f_j ||`` over unit-normalized features, which is the point
 that maximizes the summed cosine similarity to the superpixel's features. One ``index_add_`` pass for all
-superpixels and all scales of a frame; no Python loop over superpixels.
+superpixels and all scales of a frame (labels at the features' resolution; finer labels: one sparse matmul per scale
+on the CPU, a dense one on CUDA); no Python loop over superpixels.
 
 Superpixels may be finer than the feature maps (label maps at the image's resolution, features at 1/f): each
 superpixel's sum then weighs every feature pixel by how much of the superpixel it carries - the sparse matrix
@@ -81,7 +82,8 @@ class SuperpixelWeights:
 
 def nearest_cells(size_out: int, size_in: int) -> np.ndarray:
     """Per output index along one axis, the input cell its centre falls in: ``floor((i + 1/2) size_in / size_out)``
-    (torch's 'nearest-exact'; for an integer ratio also ``i * size_in // size_out``, torch's 'nearest')."""
+    in exact integer arithmetic (torch's 'nearest-exact' rule, which computes it in float32 and can take the lower
+    cell where a centre falls exactly on a cell edge; for an integer ratio also ``i * size_in // size_out``)."""
     out = np.arange(size_out, dtype=np.int64)
     return np.minimum(((2 * out + 1) * size_in) // (2 * size_out), size_in - 1)
 
@@ -167,7 +169,7 @@ def local_quantize(
         weights: for labels finer than the maps, :func:`superpixel_feature_weights` of them (on any device).
         deterministic: on CUDA, sum with a matmul (the same bits every run) instead of ``index_add_``'s float
             atomics (bits differ run to run, so k-means ties can flip). Ignored on CPU, which is deterministic
-            either way (and where ``index_add_`` is used, so CPU files do not depend on this flag). Nothing global
+            either way (``index_add_``, or the CSR matmul for finer labels: CPU files do not depend on this flag). Nothing global
             is switched: the caller decides (``QuantizerConfig.deterministic``).
 
     Returns:

@@ -164,6 +164,10 @@ def quantize_frames(
         "quantizer": config.to_dict(),
         "sets": {k: asdict(v) for k, v in sets.items()},
     }
+    if config.label_resolution == "image":
+        # Finer label maps' feature-pixel rule (the pixel centre's cell since session 9; the top-left corner's before,
+        # which differs for ratios that do not divide): a work dir of the old rule is not resumed into this one.
+        job["label_weights_rule"] = "pixel-centre"
     writer = VQFFWriter(output, job, resume=resume, distributed=ctx)
     try:
         b = config.batch_size

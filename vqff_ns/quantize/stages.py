@@ -3,8 +3,8 @@
 Per frame, :func:`local_stage`: superpixels on the RGB frame (shared by all scales and feature sets), at the
 feature maps' resolution (the paper) or at the image's (``label_resolution='image'``: masks follow object edges at
 full resolution while the features stay at 1/f), and local quantization (spherical mean per superpixel and scale,
-each feature pixel weighted by how much of the superpixel it carries); per batch of B consecutive frames, :func:`global_stage`:
-spherical k-means over the batch's pooled local codebooks, per scale, K = ceil(alpha * pooled size); then
+each feature pixel weighted by how much of the superpixel it carries); per batch of B consecutive frames,
+:func:`global_stage`: spherical k-means over the batch's pooled local codebooks, per scale, K = ceil(alpha * pooled size); then
 :func:`assemble` joins the batches into a :class:`~vqff_ns.vqff.VQFeatureField`. Pure functions of their inputs and
 the :class:`QuantizerConfig`: the driver (``quantizer.py``) streams frames through them.
 """
@@ -107,8 +107,8 @@ class QuantizerConfig:
 
     def label_size(self, image_size: tuple[int, int], feature_size: tuple[int, int]) -> tuple[int, int]:
         """(H, W) of a frame's label map for an RGB image of ``image_size`` and feature maps of ``feature_size``:
-        the feature maps' with label_resolution 'features' (and for the patch grid), else the image's over ``label_downscale`` (never coarser
-        than the feature maps: an image smaller than them is refused)."""
+        the feature maps' with label_resolution 'features' (and for the patch grid), else the image's over
+        ``label_downscale`` (never coarser than the feature maps: an image smaller than them is refused)."""
         fh, fw = (int(v) for v in feature_size)
         if self.label_resolution == "features" or self.local_quantizer == "patch":
             return fh, fw  # the paper's patch baseline is a grid over the feature maps
