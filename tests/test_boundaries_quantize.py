@@ -73,7 +73,7 @@ def quantize_args(scene, out, *extra):
 
 
 # ------------------------------------------------------------------------------------------------- numbers
-@pytest.mark.parametrize("init", ["kmeans++", "random"])
+@pytest.mark.parametrize("init", ["kmeans++", "kmeans||", "random"])
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 def test_non_finite_features_are_refused_naming_the_frame(scene, tmp_path, capsys, init, bad):
     _, features = scene
@@ -158,6 +158,14 @@ def test_maps_of_the_images_aspect_up_to_rounding_are_accepted(scene, tmp_path):
         (["--codebook-size", "0"], "codebook_size (--codebook-size) must be an integer >= 1, got 0"),
         (["--compactness", "0"], "compactness (--compactness) must be a finite number > 0, got 0.0"),
         (["--kmeans-iters", "-1"], "k-means max_iters (--kmeans-iters) must be an integer >= 0, got -1"),
+        (
+            ["--kmeans-parallel-rounds", "0"],
+            "k-means parallel_rounds (--kmeans-parallel-rounds) must be an integer >= 1, got 0",
+        ),
+        (
+            ["--kmeans-parallel-oversampling", "0"],
+            "k-means parallel_oversampling (--kmeans-parallel-oversampling) must be a finite number > 0, got 0.0",
+        ),
     ],
 )
 def test_out_of_range_settings_are_refused_up_front(scene, tmp_path, capsys, args, message):
