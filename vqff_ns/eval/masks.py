@@ -19,8 +19,8 @@ if TYPE_CHECKING:
 
 
 def upsample_mask(mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """Nearest upsampling of a mask to (H, W): each pixel takes the cell its centre falls in (torch's
-    'nearest-exact'; the same cells as the quantizer's 'area' weights)."""
+    """Nearest upsampling of a mask to (H, W): each pixel takes the cell its centre falls in
+    (:func:`~vqff_ns.quantize.local.nearest_cells`, the same cells as the quantizer's 'area' weights)."""
     h, w = mask.shape
     if (h, w) == tuple(size):
         return mask

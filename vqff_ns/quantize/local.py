@@ -57,15 +57,15 @@ class SuperpixelWeights:
 
     def csr(self, device: torch.device | str | None = None) -> Tensor:
         """``A`` as a sparse CSR tensor [S, h*w] (the entries are sorted by superpixel, then pixel: CSR's order)."""
-        segments = self.segments.to(device) if device is not None else self.segments
-        rows = torch.zeros(self.num_segments + 1, dtype=torch.long, device=segments.device)
-        rows[1:] = torch.cumsum(torch.bincount(segments, minlength=self.num_segments), 0)
+        device = self.segments.device if device is None else device
+        rows = torch.zeros(self.num_segments + 1, dtype=torch.long, device=device)
+        rows[1:] = torch.cumsum(torch.bincount(self.segments.to(device), minlength=self.num_segments), 0)
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
             return torch.sparse_csr_tensor(
                 rows,
-                self.pixels.to(segments.device),
-                self.weights.to(segments.device),
+                self.pixels.to(device),
+                self.weights.to(device),
                 (self.num_segments, self.feature_size[0] * self.feature_size[1]),
                 check_invariants=False,
             )
@@ -169,8 +169,8 @@ def local_quantize(
         weights: for labels finer than the maps, :func:`superpixel_feature_weights` of them (on any device).
         deterministic: on CUDA, sum with a matmul (the same bits every run) instead of ``index_add_``'s float
             atomics (bits differ run to run, so k-means ties can flip). Ignored on CPU, which is deterministic
-            either way (``index_add_``, or the CSR matmul for finer labels: CPU files do not depend on this flag). Nothing global
-            is switched: the caller decides (``QuantizerConfig.deterministic``).
+            either way (``index_add_``, or the CSR matmul for finer labels: CPU files do not depend on this flag).
+            Nothing global is switched: the caller decides (``QuantizerConfig.deterministic``).
 
     Returns:
         The frame's local codebook [M, S, D], unit rows (all-zero rows for labels with no pixels).

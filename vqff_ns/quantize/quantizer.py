@@ -165,8 +165,8 @@ def quantize_frames(
         "sets": {k: asdict(v) for k, v in sets.items()},
     }
     if config.label_resolution == "image":
-        # Finer label maps' feature-pixel rule (the pixel centre's cell since session 9; the top-left corner's before,
-        # which differs for ratios that do not divide): a work dir of the old rule is not resumed into this one.
+        # Finer label maps' feature-pixel rule (the cell of the pixel's centre; earlier versions took the top-left
+        # corner's, which differs for ratios that do not divide): a work dir of the old rule is not resumed into this.
         job["label_weights_rule"] = "pixel-centre"
     writer = VQFFWriter(output, job, resume=resume, distributed=ctx)
     try:

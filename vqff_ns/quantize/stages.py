@@ -4,9 +4,9 @@ Per frame, :func:`local_stage`: superpixels on the RGB frame (shared by all scal
 feature maps' resolution (the paper) or at the image's (``label_resolution='image'``: masks follow object edges at
 full resolution while the features stay at 1/f), and local quantization (spherical mean per superpixel and scale,
 each feature pixel weighted by how much of the superpixel it carries); per batch of B consecutive frames,
-:func:`global_stage`: spherical k-means over the batch's pooled local codebooks, per scale, K = ceil(alpha * pooled size); then
-:func:`assemble` joins the batches into a :class:`~vqff_ns.vqff.VQFeatureField`. Pure functions of their inputs and
-the :class:`QuantizerConfig`: the driver (``quantizer.py``) streams frames through them.
+:func:`global_stage`: spherical k-means over the batch's pooled local codebooks, per scale, K = ceil(alpha * pooled
+size); then :func:`assemble` joins the batches into a :class:`~vqff_ns.vqff.VQFeatureField`. Pure functions of
+their inputs and the :class:`QuantizerConfig`: the driver (``quantizer.py``) streams frames through them.
 """
 
 from __future__ import annotations
