@@ -57,12 +57,14 @@ speed)
     # Issue 25, one call (~8 min on an H100): the gpu preset (60 views 240x320, 30 CLIP scales + DINO) trained
     # SPEED_ITERS iterations with each kernel backend (the same seed and scene), held-out cosine of both; the Triton
     # run's render profiled and guarded; its export with the baseline and the new path; the lossless preset.
-    timeout 90 python3 -m pytest -q -p no:cacheprovider tests/test_kernels.py tests/test_lerf_render_fast.py -m gpu \
+    timeout 120 python3 -m pytest -q -p no:cacheprovider tests/test_kernels.py tests/test_lerf_render_fast.py \
+        tests/test_local.py tests/test_kmeans.py -m gpu \
         >"$OUT/kernel_tests.log" 2>&1; tail -3 "$OUT/kernel_tests.log"
     for backend in ${SPEED_BACKENDS:-torch triton}; do
         timeout "${TRAIN_TIMEOUT_S:-170}" python3 benchmarks/lerf_benchmark.py --preset gpu --device cuda --skip-naive \
             --iterations "${SPEED_ITERS:-500}" --time-budget-s "${LERF_BUDGET_S:-80}" --kernel-backend $backend \
             --scene-dir /tmp/lerf_scene --work-dir /tmp/lerf_runs_$backend --output "$OUT/lerf_train_$backend.json" \
+            --profile-steps "${TRAIN_PROFILE_STEPS:-0}" --profile-table "$OUT/train_profile_$backend.txt" \
             2>"$OUT/lerf_train_$backend.log" | grep -E "iterations/s|held-out cosine" ; echo "  ($backend)"
     done
     cfg=$(find /tmp/lerf_runs_triton/gpu -name config.yml | sort | tail -1)
@@ -70,6 +72,9 @@ speed)
     [ -n "${SKIP_PROFILE:-}" ] || timeout "${PROFILE_TIMEOUT_S:-130}" python3 benchmarks/lerf_render_profile.py --load-config "$cfg" \
         --output "$OUT/lerf_render_profile.json" --profile-table "$OUT/lerf_render_profile.txt" \
         ${PROFILE_ARGS:-} 2>"$OUT/lerf_profile.log" | tail -22
+    [ -n "${SKIP_QUANT_PROFILE:-}" ] || timeout "${QUANT_PROFILE_TIMEOUT_S:-120}" python3 \
+        benchmarks/quantize_stage_profile.py --load-config "$cfg" --output "$OUT/quantize_stage_profile.json" \
+        2>"$OUT/quantize_profile.log" | cut -c1-400
     timeout "${EXPORT_TIMEOUT_S:-150}" python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 \
         --render-frames 4 --feature-render-paths reference:torch fused:triton --presets paper \
         --work-dir /tmp/export_lerf --output "$OUT/export_lerf_gpu.json" --quiet 2>"$OUT/export_lerf.log" | tail -6

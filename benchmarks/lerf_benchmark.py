@@ -216,6 +216,60 @@ def time_rendering(model, camera, scales: list[float], device: str, repeats: int
     return results
 
 
+class ProfileWindow:
+    """Wraps ``trainer.train_iteration`` to run ``steps`` iterations, from the ``start``-th call on, under
+    torch.profiler; :meth:`report` gives the top ops by self GPU time and the window's GPU-busy fraction (issue 25:
+    where training's time goes)."""
+
+    def __init__(self, trainer, start: int, steps: int) -> None:
+        from torch.profiler import ProfilerActivity, profile
+
+        activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if torch.cuda.is_available() else [])
+        self.profiler = profile(activities=activities)
+        self.start, self.steps, self.calls, self.wall_s = start, steps, 0, 0.0
+        inner = trainer.train_iteration
+
+        def profiled(step: int):
+            self.calls += 1
+            if self.calls == self.start:
+                sync("cuda" if torch.cuda.is_available() else "cpu")
+                self.profiler.__enter__()
+                self._t = time.perf_counter()
+            out = inner(step)
+            if self.calls == self.start + self.steps - 1:
+                sync("cuda" if torch.cuda.is_available() else "cpu")
+                self.wall_s = time.perf_counter() - self._t
+                self.profiler.__exit__(None, None, None)
+            return out
+
+        trainer.train_iteration = profiled
+
+    def report(self, table_path: Path | None) -> dict:
+        if self.wall_s == 0.0:
+            return {"error": "training stopped before the profiled window ended"}
+        events = self.profiler.key_averages()
+        key = "self_device_time_total" if torch.cuda.is_available() else "self_cpu_time_total"
+        if table_path is not None:
+            table_path.write_text(
+                events.table(sort_by=key, row_limit=40) + "\n\n" + events.table(sort_by="cpu_time_total", row_limit=25)
+            )
+        busy = sum(getattr(e, key) for e in events if e.device_type.name == "CUDA") / 1e3
+        top = sorted(events, key=lambda e: getattr(e, key), reverse=True)[:15]
+        return {
+            "iterations": self.steps,
+            "wall_ms_per_iteration": 1e3 * self.wall_s / self.steps,
+            "gpu_kernel_ms_per_iteration": busy / self.steps,
+            "top_ops": [
+                {
+                    "op": e.key,
+                    "calls_per_iteration": e.count / self.steps,
+                    "ms_per_iteration": getattr(e, key) / 1e3 / self.steps,
+                }
+                for e in top
+            ],
+        }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--preset", choices=sorted(PRESETS), default="tiny")
@@ -238,6 +292,8 @@ def main() -> None:
         default="auto",
         help="the hash grids' kernel (issue 25: training it/s with torch vs Triton)",
     )
+    parser.add_argument("--profile-steps", type=int, default=0, help="profile this many iterations (after 30)")
+    parser.add_argument("--profile-table", type=Path, default=None, help="write the profiler's tables here")
     args = parser.parse_args()
     preset = PRESETS[args.preset]
     device = args.device
@@ -253,6 +309,7 @@ def main() -> None:
     trainer.setup()
     setup_s = time.perf_counter() - t
     config.save_config()  # config.yml next to the checkpoint: the run loads with eval_setup (ns-vqff export)
+    window = ProfileWindow(trainer, 30, args.profile_steps) if args.profile_steps > 0 else None
     timer = IterationTimer(trainer, device, args.time_budget_s)
     if device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
@@ -288,6 +345,7 @@ def main() -> None:
             "iterations_per_s_median": 1.0 / statistics.median(steady),
             "peak_gpu_mb": peak_train_mb,
         },
+        **({"profile": window.report(args.profile_table)} if window is not None else {}),
         "fidelity_held_out": held_out_fidelity(
             model, datamanager, scene_dir, preset["scene"].get("feature_downscale", 1)
         ),

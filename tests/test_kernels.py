@@ -14,7 +14,7 @@ from vqff_ns.errors import DependencyError, InputError
 from vqff_ns.fields.hash_encoding import KernelHashEncoding, use_kernel_hash_encodings
 from vqff_ns.kernels import launch
 from vqff_ns.kernels.hashgrid import hash_grid_encode, hash_grid_reference
-from vqff_ns.kernels.heads import gram_quadratic_form
+from vqff_ns.kernels.heads import composite_tail, gram_quadratic_form
 
 GRIDS = [  # (levels, min_res, max_res, log2 table size, features): LERF's language grid, nerfacto's, odd ones
     (12, 16, 128, 10, 8),
@@ -207,6 +207,47 @@ def test_clip_composite_with_the_triton_norms_equals_the_torch_one():
     torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
 
 
+def _composite_tail_exact(x, weights, out_w, out_b, hidden):
+    """The tail's definition in float64: h = relu(x W^T + b), o = W_out h + c, a = w / |o| over its largest entry
+    per ray; per ray sum_k a_k h_k and sum_k a_k."""
+    h = x.double() if hidden is None else (x.double() @ hidden[0].double() + hidden[1].double()).relu()
+    norms = (h @ out_w.double().T + out_b.double()).norm(dim=-1)
+    r, k = weights.shape
+    a = weights.double().repeat(x.shape[0] // (r * k), 1).reshape(-1) / norms
+    a = a.view(-1, k)
+    a = a / a.amax(dim=-1, keepdim=True).clamp_min(1e-30)
+    return (a[..., None] * h.view(-1, k, h.shape[1])).sum(1), a.sum(-1)
+
+
+@pytest.mark.parametrize(("groups", "rays", "samples", "width"), [(3, 11, 24, 32), (2, 7, 5, 16), (1, 3, 130, 16)])
+@pytest.mark.parametrize("with_hidden", [True, False])
+def test_composite_tail_is_the_weighted_sum_of_unit_outputs(groups, rays, samples, width, with_hidden):
+    """The kernel (interpreted here) and the torch route against the float64 definition: rays not a multiple of a
+    block's, more samples than a block's 128 rows, zero-weight rays and samples; float32 and half inputs."""
+    g = torch.Generator().manual_seed(groups * 100 + samples)
+    x = torch.randn(groups * rays * samples, width, generator=g).relu()
+    weights = torch.rand(rays, samples, generator=g) * (torch.rand(rays, samples, generator=g) > 0.2)
+    weights[1] = 0.0
+    out_w, out_b = torch.randn(40, width, generator=g) / width**0.5, torch.randn(40, generator=g)
+    hidden = (
+        (torch.randn(width, width, generator=g) / width**0.5, torch.randn(width, generator=g)) if with_hidden else None
+    )
+    gram, gram_bias, bias_sq = out_w.T @ out_w, 2 * out_w.T @ out_b, float(out_b.square().sum())
+    sums, totals = _composite_tail_exact(x, weights, out_w, out_b, hidden)
+    for backend in ("triton", "torch"):
+        got_sums, got_totals = composite_tail(x, weights, gram, gram_bias, bias_sq, hidden, backend)
+        assert got_sums.dtype == got_totals.dtype == torch.float32
+        torch.testing.assert_close(got_sums.double(), sums, rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(got_totals.double(), totals, rtol=1e-5, atol=1e-5)
+    assert torch.equal(got_totals.view(groups, rays)[:, 1], torch.zeros(groups))
+    half = tuple(t.half() for t in hidden) if hidden is not None else None
+    got_sums, got_totals = composite_tail(x.half(), weights, gram.half(), gram_bias.half(), bias_sq, half, "triton")
+    scale = sums.abs().amax()
+    torch.testing.assert_close(got_sums.double() / scale, sums / scale, rtol=0, atol=2e-2)
+    with pytest.raises(InputError, match=r"takes x \[G R K, H\]"):
+        composite_tail(x[:-1], weights, gram, gram_bias, bias_sq, hidden, "triton")
+
+
 @pytest.mark.gpu
 def test_gram_kernel_on_cuda_half_and_float32():
     """float16 runs the kernel; float32 (heads without autocast) takes the reference under auto (its tiles would
@@ -220,3 +261,22 @@ def test_gram_kernel_on_cuda_half_and_float32():
     torch.testing.assert_close(gram_quadratic_form(x, gram, bias), exact, rtol=1e-4, atol=1e-3)
     with pytest.raises(InputError, match="16-bit inputs"):
         gram_quadratic_form(x, gram, bias, "triton")
+
+
+@pytest.mark.gpu
+def test_composite_tail_kernel_on_cuda_at_lerf_sizes():
+    """The compiled kernel at vqff-lerf's shape (width 256, 24 samples, the last hidden layer fused) against the
+    float64 definition and the torch route, in float16 (the export's heads)."""
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(2 * 1000 * 24, 256, generator=g).relu().cuda()
+    weights = (torch.rand(1000, 24, generator=g) ** 4).cuda()
+    out_w, out_b = (torch.randn(512, 256, generator=g) / 16).cuda(), torch.randn(512, generator=g).cuda()
+    hidden = ((torch.randn(256, 256, generator=g) / 16).cuda(), (torch.randn(256, generator=g) / 4).cuda())
+    gram, gram_bias, bias_sq = out_w.T @ out_w, 2 * out_w.T @ out_b, float(out_b.square().sum())
+    sums, totals = _composite_tail_exact(x, weights, out_w, out_b, hidden)
+    half = (hidden[0].half(), hidden[1].half())
+    for backend in ("triton", "torch"):
+        got_sums, got_totals = composite_tail(x.half(), weights, gram.half(), gram_bias.half(), bias_sq, half, backend)
+        cosine = torch.nn.functional.cosine_similarity(got_sums.double(), sums, dim=-1)
+        assert float(cosine.min()) > 0.9999, backend
+        torch.testing.assert_close(got_totals.double(), totals, rtol=2e-3, atol=2e-3)

@@ -254,3 +254,17 @@ def test_kmeans_parallel_on_cuda_matches_cpu_objective_and_is_deterministic():
     gpu, gpu2 = (spherical_kmeans(x.cuda(), 30, config) for _ in range(2))
     assert torch.equal(gpu.assignments, gpu2.assignments)
     assert torch.allclose(cpu.objective, gpu.objective.cpu(), atol=0.01)
+
+
+def test_ordered_centre_sums_match_scatter_add():
+    """The CUDA path's atomics-free centre sums (run here on CPU tensors) against scatter_add_, with empty centres."""
+    from vqff_ns.quantize.kmeans import _centre_sums
+
+    g = torch.Generator().manual_seed(5)
+    x = torch.randn(3, 200, 16, generator=g)
+    indices = torch.randint(0, 9, (3, 200), generator=g)  # centres 9..11 stay empty
+    sums, counts = _centre_sums(x, indices, 12, ordered=True)
+    reference, reference_counts = _centre_sums(x, indices, 12, ordered=False)
+    torch.testing.assert_close(sums, reference, atol=1e-5, rtol=1e-5)
+    assert torch.equal(counts, reference_counts) and int(counts[:, 9:].sum()) == 0
+    assert torch.equal(sums[:, 9:], torch.zeros(3, 3, 16))

@@ -190,3 +190,29 @@ def test_fine_labels_sparse_matmul_gives_the_bits_of_the_weighted_gather(mode):
     assert torch.equal(ours, reference)
     per_entry = (ours[:, weights.segments] * flat[:, weights.pixels]).sum(-1) @ weights.weights / labels.size
     torch.testing.assert_close(decoded_cosine(feats, ours, torch.from_numpy(labels), weights), per_entry)
+
+
+@pytest.mark.parametrize("mode", [None, "area", "bilinear"])
+def test_sorted_segment_sums_match_index_add(mode, monkeypatch):
+    """The CUDA path's atomics-free sum (run here on CPU tensors) against index_add_, with empty superpixels and
+    scale blocks smaller than the maps (several gathers)."""
+    from vqff_ns.quantize import local
+    from vqff_ns.quantize.local import normalize, sorted_segment_sums, superpixel_feature_weights
+
+    g = torch.Generator().manual_seed(3)
+    feats = normalize(torch.randn(5, 12 * 16, 8, generator=g))
+    s = 40  # labels use 0..34: five superpixels stay empty
+    monkeypatch.setattr(local, "_MAX_GATHER_ELEMENTS", 2 * 12 * 16 * 8)
+    if mode is None:
+        labels = torch.randint(0, 35, (12 * 16,), generator=g)
+        reference = torch.zeros(5, s, 8).index_add_(1, labels, feats)
+        ours = sorted_segment_sums(feats, s, labels)
+    else:
+        labels = torch.randint(0, 35, (24, 32), generator=g)
+        w = superpixel_feature_weights(labels, s, (12, 16), mode)
+        reference = torch.zeros(5, s, 8).index_add_(1, w.segments, feats[:, w.pixels] * w.weights[None, :, None])
+        ours = sorted_segment_sums(feats, s, w.segments, w.pixels, w.weights)
+    torch.testing.assert_close(ours, reference, atol=1e-5, rtol=1e-5)
+    assert torch.equal(ours[:, 35:], torch.zeros(5, 5, 8))
+    with pytest.raises(ValueError, match="past the"):
+        sorted_segment_sums(feats, 30, torch.arange(12 * 16) % 35)

@@ -67,3 +67,109 @@ def gram_quadratic_form(
             **extra, **launch_options(x.device, exact=False),
         )  # fmt: skip
     return out
+
+
+def composite_tail_reference(
+    x: Float[Tensor, "N H"],
+    weights: Float[Tensor, "R K"],
+    gram: Float[Tensor, "H H"],
+    gram_bias: Float[Tensor, " H"],
+    bias_sq: float,
+    hidden: tuple[Tensor, Tensor] | None = None,
+) -> tuple[Float[Tensor, "G H"], Float[Tensor, " G"]]:
+    """:func:`composite_tail` in torch (float32 sums over the activations in ``x``'s dtype)."""
+    num_rays, samples = weights.shape
+    if hidden is not None:
+        x = torch._addmm_activation(hidden[1], x, hidden[0])
+    groups = x.shape[0] // (num_rays * samples)
+    squared = gram_quadratic_form_reference(x, gram, gram_bias) + bias_sq
+    norms = squared.clamp_min(1e-24).sqrt().view(groups, num_rays, samples)
+    a = weights[None].float() / norms
+    a = (a / a.amax(dim=-1, keepdim=True).clamp_min(1e-30)).view(-1, samples)
+    sums = torch.einsum("gk,gkh->gh", a, x.view(-1, samples, x.shape[1]).float())
+    return sums, a.sum(dim=-1)
+
+
+def composite_tail(
+    x: Float[Tensor, "N H"],
+    weights: Float[Tensor, "R K"],
+    gram: Float[Tensor, "H H"],
+    gram_bias: Float[Tensor, " H"],
+    bias_sq: float,
+    hidden: tuple[Tensor, Tensor] | None = None,
+    backend: KernelBackend = "auto",
+) -> tuple[Float[Tensor, "G H"], Float[Tensor, " G"]]:
+    """The CLIP composite's tail in one pass over the activations (``VQFFLanguageField.clip_composite``): for rows
+    ``x`` = G groups (scales) x R rays x K samples of hidden activations, optionally the last hidden layer
+    ``h = relu(x W^T + b)`` (``hidden`` = (W^T, b)), each row's output norm ``sqrt(h . (G h + g) + |c|^2)``, the
+    weights ``a = w / norm`` divided by their largest entry per ray, and per ray ``sum_k a_k h_k`` and ``sum_k a_k``.
+
+    The Triton kernel keeps ``h`` in registers: the last hidden layer's output, its norms and the weighted sum never
+    go to memory (the torch route writes ``h``, reads it for the norms and again for the sum). Its sums are float32
+    over the 16-bit ``h``.
+
+    Args:
+        x: [G R K, H] activations (float16/bfloat16 on CUDA), rows ordered (group, ray, sample).
+        weights: [R, K] compositing weights, shared by the groups.
+        gram, gram_bias, bias_sq: ``W^T W``, ``2 W^T c`` (in ``x``'s dtype) and ``|c|^2`` of the last layer.
+        hidden: the last hidden layer's transposed weight [H, H] and bias [H] in ``x``'s dtype, or None.
+        backend: auto (Triton on CUDA where supported, else the reference), triton, torch.
+
+    Returns:
+        sums [G R, H] and totals [G R], float32.
+    """
+    num_rays, samples = weights.shape
+    width = x.shape[1] if x.ndim == 2 else -1
+    if (
+        x.ndim != 2
+        or num_rays * samples == 0
+        or x.shape[0] % (num_rays * samples)
+        or gram.shape != (width, width)
+        or gram_bias.shape != (width,)
+        or (hidden is not None and (hidden[0].shape != (width, width) or hidden[1].shape != (width,)))
+    ):
+        raise InputError(
+            f"composite_tail takes x [G R K, H] for weights [R, K], gram [H, H], gram_bias [H] and hidden ([H, H], "
+            f"[H]) or None, got {list(x.shape)}, {list(weights.shape)}, {list(gram.shape)}, {list(gram_bias.shape)}"
+            + ("" if hidden is None else f", {list(hidden[0].shape)}, {list(hidden[1].shape)}")
+        )
+    half = x.dtype in (torch.float16, torch.bfloat16)
+    same = all(t.dtype == x.dtype for t in (gram, *(hidden or ())))
+    supported = width >= 16 and not width & (width - 1) and same and (half or not x.is_cuda)
+    if not use_triton(backend, x.device) or (backend == "auto" and not supported):
+        return composite_tail_reference(x, weights, gram, gram_bias, bias_sq, hidden)
+    if not supported:
+        raise InputError(
+            "the Triton composite kernel takes a power-of-two width >= 16, every matrix in x's dtype and (on CUDA) "
+            f"16-bit inputs, got width {width}, {x.dtype}; use the torch backend"
+        )
+    from vqff_ns.kernels import heads_triton
+
+    groups_rays = x.shape[0] // samples
+    sums = torch.empty(groups_rays, width, dtype=torch.float32, device=x.device)
+    totals = torch.empty(groups_rays, dtype=torch.float32, device=x.device)
+    x, gram, gram_bias = x.contiguous(), gram.contiguous(), gram_bias.contiguous()
+    weights = weights.float().contiguous()
+    hidden_t, hidden_bias = (t.contiguous() for t in hidden) if hidden is not None else (gram, gram_bias)
+    kernel = compiled(heads_triton.composite_tail_kernel, x.device)
+    for block_rows, warps in _COMPOSITE_BLOCKS if x.is_cuda else ((128, None),):
+        block_rows = max(block_rows, 1 << (samples - 1).bit_length())
+        rays_per_block = block_rows // samples
+        extra = {"num_warps": warps, "num_stages": 2} if x.is_cuda else {}
+        try:
+            kernel[(-(-groups_rays // rays_per_block),)](
+                x, hidden_t, hidden_bias, gram, gram_bias, weights, sums, totals, float(bias_sq), groups_rays,
+                num_rays, width=width, samples=samples, rays_per_block=rays_per_block, block_rows=block_rows,
+                block_k=min(64, width), has_hidden=hidden is not None, **extra, **launch_options(x.device, exact=False),
+            )  # fmt: skip
+        except Exception as error:  # a block too large for this GPU's shared memory: the next size down
+            if type(error).__name__ != "OutOfResources" or block_rows == _COMPOSITE_BLOCKS[-1][0]:
+                raise
+            continue
+        return sums, totals
+    raise AssertionError("unreachable")
+
+
+_COMPOSITE_BLOCKS = ((128, 8), (64, 4))
+"""(rows, warps) per program of the composite kernel on CUDA, largest first: a size that needs more shared memory
+than the GPU has (``OutOfResources``) falls back to the next."""

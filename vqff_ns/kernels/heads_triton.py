@@ -6,7 +6,7 @@ product's write, and two more passes over it).
 """
 
 import triton.language as tl
-from triton.language.standard import _sum_combine
+from triton.language.standard import _elementwise_max, _sum_combine
 
 
 def gram_quadratic_form_kernel(
@@ -32,3 +32,60 @@ def gram_quadratic_form_kernel(
     x = tl.load(x_ptr + rows[:, None] * width + cols[None, :], mask=valid[:, None], other=0.0).to(tl.float32)
     # tl.reduce with the standard sum (what tl.sum is) runs compiled and in the interpreter alike.
     tl.store(out_ptr + rows, tl.reduce(acc * x, 1, _sum_combine), mask=valid)
+
+
+def composite_tail_kernel(
+    x_ptr,
+    hidden_t_ptr,
+    hidden_bias_ptr,
+    gram_ptr,
+    gram_bias_ptr,
+    weights_ptr,
+    sums_ptr,
+    totals_ptr,
+    bias_sq,
+    num_rays,
+    rays_per_group,
+    width: tl.constexpr,
+    samples: tl.constexpr,
+    rays_per_block: tl.constexpr,
+    block_rows: tl.constexpr,
+    block_k: tl.constexpr,
+    has_hidden: tl.constexpr,
+):
+    """``rays_per_block`` whole rays (``samples`` rows each) per program: the last hidden layer (``has_hidden``),
+    each row's norm ``sqrt(h . (G h + g) + |c|^2)``, ``a = w / norm`` divided by its largest entry per ray, and per
+    ray ``sum_k a_k h_k`` and ``sum_k a_k`` (float32)."""
+    first_ray = tl.program_id(0).to(tl.int64) * rays_per_block
+    local = tl.arange(0, block_rows)
+    ray_of_row = local // samples
+    ray = first_ray + ray_of_row
+    valid = (local < rays_per_block * samples) & (ray < num_rays)
+    rows = first_ray * samples + local
+    cols = tl.arange(0, width)
+    if has_hidden:
+        acc = tl.full((block_rows, width), 0.0, tl.float32)
+        for k0 in range(0, width, block_k):
+            ks = k0 + tl.arange(0, block_k)
+            a = tl.load(x_ptr + rows[:, None] * width + ks[None, :], mask=valid[:, None], other=0.0)
+            b = tl.load(hidden_t_ptr + ks[:, None] * width + cols[None, :])
+            acc = tl.dot(a, b, acc)
+        acc += tl.load(hidden_bias_ptr + cols).to(tl.float32)[None, :]
+        h = tl.maximum(acc, 0.0).to(x_ptr.dtype.element_ty)
+    else:
+        h = tl.load(x_ptr + rows[:, None] * width + cols[None, :], mask=valid[:, None], other=0.0)
+    gh = tl.dot(h, tl.load(gram_ptr + cols[:, None] * width + cols[None, :]))
+    gh += tl.load(gram_bias_ptr + cols).to(tl.float32)[None, :]
+    hf = h.to(tl.float32)
+    squared = tl.reduce(gh * hf, 1, _sum_combine) + bias_sq
+    norms = tl.sqrt(tl.maximum(squared, 1e-24))
+    sample = local - ray_of_row * samples
+    w = tl.load(weights_ptr + (ray % rays_per_group) * samples + sample, mask=valid, other=0.0).to(tl.float32)
+    a = tl.where(valid, w / norms, 0.0)
+    for i in range(rays_per_block):
+        mine = tl.where(ray_of_row == i, a, 0.0)
+        mine = mine / tl.maximum(tl.reduce(mine, 0, _elementwise_max), 1e-30)
+        out_ray = first_ray + i
+        keep = out_ray < num_rays
+        tl.store(sums_ptr + out_ray * width + cols, tl.reduce(mine[:, None] * hf, 0, _sum_combine), mask=keep)
+        tl.store(totals_ptr + out_ray, tl.reduce(mine, 0, _sum_combine), mask=keep)

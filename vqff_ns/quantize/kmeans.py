@@ -3,7 +3,7 @@
 Global quantization clusters the pooled local codebooks of a batch of frames, separately per scale. All scales of
 a batch pool the same number of vectors (superpixels are shared across scales), so the M problems run as one
 batched problem ``[G, n, D]``: assignment is a chunked batched matmul (memory stays bounded), the centre update is
-a scatter on CPU and a one-hot matmul on CUDA (deterministic, unlike float atomics). Greedy k-means++ seeding (or
+a scatter on CPU and a sorted segment sum on CUDA (deterministic, unlike float atomics). Greedy k-means++ seeding (or
 k-means||, for large pooled sets), empty clusters re-seeded with the worst-fit points, deterministic under a seed
 on a given device.
 
@@ -23,7 +23,7 @@ from jaxtyping import Float, Int
 from torch import Tensor
 
 from vqff_ns.errors import DependencyError, InputError
-from vqff_ns.quantize.local import normalize
+from vqff_ns.quantize.local import normalize, sorted_segment_sums
 
 
 @dataclass
@@ -124,18 +124,16 @@ def assign(
 
 
 def _centre_sums(
-    x: Float[Tensor, "G n D"], indices: Int[Tensor, "G n"], k: int, max_block_elements: int
+    x: Float[Tensor, "G n D"], indices: Int[Tensor, "G n"], k: int, ordered: bool | None = None
 ) -> tuple[Float[Tensor, "G K D"], Float[Tensor, "G K"]]:
+    """Per group, the sum and count of the points assigned to each centre. ``ordered`` (default: on CUDA) sums with
+    :func:`sorted_segment_sums` (gathers the points once: ``G n D`` extra values), else ``scatter_add_``."""
     g, n, d = x.shape
-    if x.device.type == "cuda":
-        # One-hot matmul: deterministic on CUDA (scatter_add with float atomics is not) and fast.
-        sums = torch.zeros(g, k, d, dtype=x.dtype, device=x.device)
-        rows = _rows_per_block(g, k, n, max_block_elements)
-        for start in range(0, n, rows):
-            idx = indices[:, start : start + rows]
-            one_hot = torch.zeros(g, idx.shape[1], k, dtype=x.dtype, device=x.device)
-            one_hot.scatter_(2, idx[..., None], 1.0)
-            sums.baddbmm_(one_hot.transpose(1, 2), x[:, start : start + rows])
+    if x.device.type == "cuda" if ordered is None else ordered:
+        # Each centre's members summed in order (no float atomics: deterministic on CUDA, unlike scatter_add), one
+        # gather of the points: memory-bound, where the one-hot matmul it replaces cost 2 n K D FLOPs per group.
+        keys = (indices + torch.arange(g, device=x.device)[:, None] * k).reshape(-1)
+        sums = sorted_segment_sums(x.reshape(1, g * n, d), g * k, keys).view(g, k, d)
     else:
         sums = torch.zeros(g, k, d, dtype=x.dtype, device=x.device)
         sums.scatter_add_(1, indices[..., None].expand(g, n, d), x)
@@ -351,7 +349,7 @@ def spherical_kmeans(x: Float[Tensor, "G n D"], k: int, config: KMeansConfig | N
     objective = best.mean(dim=1)
     iterations = 0
     for iterations in range(1, config.max_iters + 1):  # noqa: B007 - the count is reported
-        sums, counts = _centre_sums(x, indices, k, block)
+        sums, counts = _centre_sums(x, indices, k)
         new_centres = torch.where(counts[..., None] > 0, normalize(sums), centres)
         _reseed_empty(new_centres, counts, x, best)
         centres = new_centres

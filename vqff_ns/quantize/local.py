@@ -2,8 +2,9 @@
 
 ``c_{s_k} = sum_{f_j in s_k} f_j / || sum_{f_j in s_k} f_j ||`` over unit-normalized features, which is the point
 that maximizes the summed cosine similarity to the superpixel's features. One ``index_add_`` pass for all
-superpixels and all scales of a frame (labels at the features' resolution; finer labels: one sparse matmul per scale
-on the CPU, a dense one on CUDA); no Python loop over superpixels.
+superpixels and all scales of a frame on the CPU (labels at the features' resolution; finer labels: one sparse
+matmul per scale), a sorted segment sum on CUDA (:func:`sorted_segment_sums`: no atomics); no Python loop over
+superpixels.
 
 Superpixels may be finer than the feature maps (label maps at the image's resolution, features at 1/f): each
 superpixel's sum then weighs every feature pixel by how much of the superpixel it carries - the sparse matrix
@@ -167,8 +168,8 @@ def local_quantize(
             with ``weights``.
         num_segments: S.
         weights: for labels finer than the maps, :func:`superpixel_feature_weights` of them (on any device).
-        deterministic: on CUDA, sum with a matmul (the same bits every run) instead of ``index_add_``'s float
-            atomics (bits differ run to run, so k-means ties can flip). Ignored on CPU, which is deterministic
+        deterministic: on CUDA, sum each superpixel's rows in order (:func:`sorted_segment_sums`, the same bits every
+            run) instead of ``index_add_``'s float atomics (bits differ run to run, so k-means ties can flip). Ignored on CPU, which is deterministic
             either way (``index_add_``, or the CSR matmul for finer labels: CPU files do not depend on this flag).
             Nothing global is switched: the caller decides (``QuantizerConfig.deterministic``).
 
@@ -199,13 +200,7 @@ def local_quantize(
         segments = weights.segments.to(device)
         pixels, values = weights.pixels.to(device), weights.weights.to(device)
     if device.type == "cuda" and deterministic:
-        # A [S, h*w] densely, one matmul per scale block: no atomics, the same bits every run.
-        dense = torch.zeros(num_segments, h * w, dtype=flat.dtype, device=device)
-        if pixels is None:
-            dense[segments, torch.arange(h * w, device=device)] = 1.0
-        else:
-            dense[segments, pixels] = values
-        return normalize(torch.matmul(dense, flat))
+        return normalize(sorted_segment_sums(flat, num_segments, segments, pixels, values))
     if pixels is not None and device.type == "cpu":
         # A sparse matmul per scale: ~10x faster than gathering the weighted feature rows, and the same bits (each
         # superpixel's row is summed in the entries' order, as index_add_ does).
@@ -220,6 +215,45 @@ def local_quantize(
         block = flat[start : start + step, pixels] * values[None, :, None]
         sums[start : start + step].index_add_(1, segments, block)
     return normalize(sums)
+
+
+def sorted_segment_sums(
+    flat: Float[Tensor, "M P D"],
+    num_segments: int,
+    segments: Int[Tensor, " E"],
+    pixels: Int[Tensor, " E"] | None = None,
+    values: Float[Tensor, " E"] | None = None,
+) -> Float[Tensor, "M S D"]:
+    """``sums[m, s] = sum_e values_e flat[m, pixels_e]`` over the entries e of superpixel s (``pixels`` None: one entry
+    per pixel, ``segments`` its label, weight 1), without atomics: the rows are gathered in superpixel order and each
+    superpixel's run is summed in that order (``torch.segment_reduce``), so the bits are the same every run.
+
+    The export's local stage on CUDA: memory-bound (one gather and one read of the maps), where the dense ``A @ F``
+    matmul it replaces cost ``2 S P D`` float32 FLOPs per scale (40 ms per 30-scale 240x320 frame at 1024 superpixels
+    on an H100). Entries of ``pixels`` must be sorted by segment (:class:`SuperpixelWeights` are). Scales are gathered
+    in blocks of at most ``_MAX_GATHER_ELEMENTS`` values. Runs on any device (the CPU path of :func:`local_quantize`
+    keeps ``index_add_``; tests compare the two)."""
+    m, _, d = flat.shape
+    segments = segments.to(flat.device).long()
+    if pixels is None:
+        rows = torch.argsort(segments, stable=True)
+        scale = None
+    else:
+        rows = pixels.to(flat.device).long()
+        scale = values.to(flat)[None, :, None]
+    lengths = torch.bincount(segments, minlength=num_segments)
+    if lengths.numel() != num_segments:
+        raise ValueError(f"segment labels reach {lengths.numel() - 1}, past the {num_segments} superpixels")
+    sums = flat.new_empty(m, num_segments, d)
+    step = max(1, _MAX_GATHER_ELEMENTS // max(1, rows.numel() * d))
+    for start in range(0, m, step):
+        block = flat[start : start + step, rows]
+        if scale is not None:
+            block = block * scale
+        sums[start : start + step] = torch.segment_reduce(
+            block, "sum", lengths=lengths.expand(block.shape[0], -1).contiguous(), axis=1, unsafe=True
+        )
+    return sums
 
 
 def decode_local(codebook: Float[Tensor, "M S D"], labels: Int[Tensor, "H W"]) -> Float[Tensor, "M H W D"]:
