@@ -76,7 +76,7 @@ speed)
         benchmarks/quantize_stage_profile.py --load-config "$cfg" --output "$OUT/quantize_stage_profile.json" \
         2>"$OUT/quantize_profile.log" | cut -c1-400
     timeout "${EXPORT_TIMEOUT_S:-150}" python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 \
-        --render-frames 4 --feature-render-paths reference:torch fused:triton --presets paper \
+        --render-frames 4 --feature-render-paths ${EXPORT_PATHS:-reference:torch fused:triton} --presets paper \
         --work-dir /tmp/export_lerf --output "$OUT/export_lerf_gpu.json" --quiet 2>"$OUT/export_lerf.log" | tail -6
     timeout "${PRESETS_TIMEOUT_S:-70}" python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 \
         --render-frames 1 --repeats 1 --feature-render-paths fused:triton --presets lossless \
