@@ -60,6 +60,13 @@ speed)
     timeout 120 python3 -m pytest -q -p no:cacheprovider tests/test_kernels.py tests/test_lerf_render_fast.py \
         tests/test_local.py tests/test_kmeans.py -m gpu \
         >"$OUT/kernel_tests.log" 2>&1; tail -3 "$OUT/kernel_tests.log"
+    # The composite kernel's launch configurations timed on this GPU; the fastest is used for the rest of the stage.
+    if [ -z "${SKIP_COMPOSITE_BENCH:-}" ]; then
+        best=$(timeout 120 python3 benchmarks/composite_kernel_bench.py --output "$OUT/composite_kernel_bench.json" \
+            2>"$OUT/composite_bench.log" | tee -a "$OUT/composite_bench.log" | grep '^BEST=' | cut -d= -f2)
+        grep -h '"route"' "$OUT/composite_bench.log" | cut -c1-160
+        [ -n "$best" ] && export VQFF_COMPOSITE_BLOCKS="$best" && echo "VQFF_COMPOSITE_BLOCKS=$best"
+    fi
     for backend in ${SPEED_BACKENDS:-torch triton}; do
         timeout "${TRAIN_TIMEOUT_S:-170}" python3 benchmarks/lerf_benchmark.py --preset gpu --device cuda --skip-naive \
             --iterations "${SPEED_ITERS:-500}" --time-budget-s "${LERF_BUDGET_S:-80}" --kernel-backend $backend \

@@ -280,3 +280,16 @@ def test_composite_tail_kernel_on_cuda_at_lerf_sizes():
         cosine = torch.nn.functional.cosine_similarity(got_sums.double(), sums, dim=-1)
         assert float(cosine.min()) > 0.9999, backend
         torch.testing.assert_close(got_totals.double(), totals, rtol=2e-3, atol=2e-3)
+
+
+def test_composite_blocks_from_the_environment(monkeypatch):
+    from vqff_ns.kernels.heads import _blocks_from_environment
+
+    monkeypatch.delenv("VQFF_COMPOSITE_BLOCKS", raising=False)
+    assert _blocks_from_environment() is None
+    monkeypatch.setenv("VQFF_COMPOSITE_BLOCKS", "128,8,2; 64,4,3")
+    assert _blocks_from_environment() == [(128, 8, 2), (64, 4, 3)]
+    for bad in ("128,8", "96,4,2", "a,b,c", ";"):
+        monkeypatch.setenv("VQFF_COMPOSITE_BLOCKS", bad)
+        with pytest.raises(InputError, match="rows,warps,stages"):
+            _blocks_from_environment()

@@ -214,7 +214,7 @@ class VQFFLanguageField(nn.Module):
         out_weight, out_bias = last.weight.float(), last.bias.float()
         gram = (out_weight.T @ out_weight).to(compute_dtype)  # [H, H], symmetric
         gram_bias = (2.0 * out_weight.T @ out_bias).to(compute_dtype)
-        bias_sq = float(out_bias.square().sum())
+        bias_sq = out_bias.square().sum()  # a tensor: no host sync
         # On CUDA the Gram kernel takes 16-bit activations: float32 heads (no autocast) take the torch expression.
         half = compute_dtype in (torch.float16, torch.bfloat16)
         norms_backend = kernel_backend if half or not features.is_cuda else "torch"

@@ -6,6 +6,9 @@ For a linear last layer ``o = W h + c``, ``|o|^2 = h . (G h + g) + |c|^2`` with 
 
 from __future__ import annotations
 
+import os
+from collections.abc import Sequence
+
 import torch
 import torch.nn.functional as F
 from jaxtyping import Float
@@ -74,7 +77,7 @@ def composite_tail_reference(
     weights: Float[Tensor, "R K"],
     gram: Float[Tensor, "H H"],
     gram_bias: Float[Tensor, " H"],
-    bias_sq: float,
+    bias_sq: float | Tensor,
     hidden: tuple[Tensor, Tensor] | None = None,
 ) -> tuple[Float[Tensor, "G H"], Float[Tensor, " G"]]:
     """:func:`composite_tail` in torch (float32 sums over the activations in ``x``'s dtype)."""
@@ -95,9 +98,10 @@ def composite_tail(
     weights: Float[Tensor, "R K"],
     gram: Float[Tensor, "H H"],
     gram_bias: Float[Tensor, " H"],
-    bias_sq: float,
+    bias_sq: float | Tensor,
     hidden: tuple[Tensor, Tensor] | None = None,
     backend: KernelBackend = "auto",
+    blocks: Sequence[tuple[int, int, int]] | None = None,
 ) -> tuple[Float[Tensor, "G H"], Float[Tensor, " G"]]:
     """The CLIP composite's tail in one pass over the activations (``VQFFLanguageField.clip_composite``): for rows
     ``x`` = G groups (scales) x R rays x K samples of hidden activations, optionally the last hidden layer
@@ -111,9 +115,13 @@ def composite_tail(
     Args:
         x: [G R K, H] activations (float16/bfloat16 on CUDA), rows ordered (group, ray, sample).
         weights: [R, K] compositing weights, shared by the groups.
-        gram, gram_bias, bias_sq: ``W^T W``, ``2 W^T c`` (in ``x``'s dtype) and ``|c|^2`` of the last layer.
+        gram, gram_bias, bias_sq: ``W^T W``, ``2 W^T c`` (in ``x``'s dtype) and ``|c|^2`` of the last layer (a
+            0-d tensor on ``x``'s device needs no host sync).
         hidden: the last hidden layer's transposed weight [H, H] and bias [H] in ``x``'s dtype, or None.
         backend: auto (Triton on CUDA where supported, else the reference), triton, torch.
+        blocks: (rows, warps, stages) launch configurations on CUDA, tried in order until one fits the GPU's shared
+            memory (default: ``VQFF_COMPOSITE_BLOCKS`` if set, e.g. ``128,8,2;64,4,2``, else
+            :data:`COMPOSITE_BLOCKS`; a fixed list, so a GPU gives the same bits every run).
 
     Returns:
         sums [G R, H] and totals [G R], float32.
@@ -151,25 +159,45 @@ def composite_tail(
     x, gram, gram_bias = x.contiguous(), gram.contiguous(), gram_bias.contiguous()
     weights = weights.float().contiguous()
     hidden_t, hidden_bias = (t.contiguous() for t in hidden) if hidden is not None else (gram, gram_bias)
+    bias_sq = torch.as_tensor(bias_sq, dtype=torch.float32, device=x.device).reshape(1)
     kernel = compiled(heads_triton.composite_tail_kernel, x.device)
-    for block_rows, warps in _COMPOSITE_BLOCKS if x.is_cuda else ((128, None),):
+    candidates = list(blocks or _blocks_from_environment() or COMPOSITE_BLOCKS) if x.is_cuda else [(128, 0, 0)]
+    for index, (block_rows, warps, stages) in enumerate(candidates):
         block_rows = max(block_rows, 1 << (samples - 1).bit_length())
         rays_per_block = block_rows // samples
-        extra = {"num_warps": warps, "num_stages": 2} if x.is_cuda else {}
+        extra = {"num_warps": warps, "num_stages": stages} if x.is_cuda else {}
         try:
             kernel[(-(-groups_rays // rays_per_block),)](
-                x, hidden_t, hidden_bias, gram, gram_bias, weights, sums, totals, float(bias_sq), groups_rays,
-                num_rays, width=width, samples=samples, rays_per_block=rays_per_block, block_rows=block_rows,
+                x, hidden_t, hidden_bias, gram, gram_bias, weights, sums, totals, bias_sq, groups_rays,
+                num_rays, width=width, samples=samples, rays_per_block=rays_per_block,
+                block_rays=max(16, 1 << (rays_per_block - 1).bit_length()), block_rows=block_rows,
                 block_k=min(64, width), has_hidden=hidden is not None, **extra, **launch_options(x.device, exact=False),
             )  # fmt: skip
-        except Exception as error:  # a block too large for this GPU's shared memory: the next size down
-            if type(error).__name__ != "OutOfResources" or block_rows == _COMPOSITE_BLOCKS[-1][0]:
+        except Exception as error:  # too large for this GPU's shared memory: the next configuration
+            if type(error).__name__ != "OutOfResources" or index == len(candidates) - 1:
                 raise
             continue
         return sums, totals
-    raise AssertionError("unreachable")
+    raise InputError("composite_tail got an empty list of launch configurations")
 
 
-_COMPOSITE_BLOCKS = ((128, 8), (64, 4))
-"""(rows, warps) per program of the composite kernel on CUDA, largest first: a size that needs more shared memory
-than the GPU has (``OutOfResources``) falls back to the next."""
+COMPOSITE_BLOCKS: tuple[tuple[int, int, int], ...] = ((128, 8, 2), (64, 4, 2))
+"""(rows, warps, stages) per program of the composite kernel on CUDA, tried in order: a configuration that needs
+more shared memory than the GPU has (``OutOfResources``) falls back to the next."""
+
+
+def _blocks_from_environment() -> list[tuple[int, int, int]] | None:
+    """``VQFF_COMPOSITE_BLOCKS`` (``rows,warps,stages`` separated by ``;``), for tuning on a new GPU; None if unset."""
+    text = os.environ.get("VQFF_COMPOSITE_BLOCKS", "").strip()
+    if not text:
+        return None
+    try:
+        blocks = [tuple(int(v) for v in item.split(",")) for item in text.split(";") if item.strip()]
+    except ValueError:
+        blocks = []
+    if not blocks or any(len(b) != 3 or min(b) < 1 or b[0] & (b[0] - 1) for b in blocks):
+        raise InputError(
+            f"VQFF_COMPOSITE_BLOCKS={text!r}: give rows,warps,stages (rows a power of two) separated by ';', "
+            "e.g. 128,8,2;64,4,2"
+        )
+    return blocks

@@ -43,12 +43,13 @@ def composite_tail_kernel(
     weights_ptr,
     sums_ptr,
     totals_ptr,
-    bias_sq,
+    bias_sq_ptr,
     num_rays,
     rays_per_group,
     width: tl.constexpr,
     samples: tl.constexpr,
     rays_per_block: tl.constexpr,
+    block_rays: tl.constexpr,
     block_rows: tl.constexpr,
     block_k: tl.constexpr,
     has_hidden: tl.constexpr,
@@ -76,16 +77,18 @@ def composite_tail_kernel(
         h = tl.load(x_ptr + rows[:, None] * width + cols[None, :], mask=valid[:, None], other=0.0)
     gh = tl.dot(h, tl.load(gram_ptr + cols[:, None] * width + cols[None, :]))
     gh += tl.load(gram_bias_ptr + cols).to(tl.float32)[None, :]
-    hf = h.to(tl.float32)
-    squared = tl.reduce(gh * hf, 1, _sum_combine) + bias_sq
+    squared = tl.reduce(gh * h.to(tl.float32), 1, _sum_combine) + tl.load(bias_sq_ptr)
     norms = tl.sqrt(tl.maximum(squared, 1e-24))
     sample = local - ray_of_row * samples
     w = tl.load(weights_ptr + (ray % rays_per_group) * samples + sample, mask=valid, other=0.0).to(tl.float32)
     a = tl.where(valid, w / norms, 0.0)
-    for i in range(rays_per_block):
-        mine = tl.where(ray_of_row == i, a, 0.0)
-        mine = mine / tl.maximum(tl.reduce(mine, 0, _elementwise_max), 1e-30)
-        out_ray = first_ray + i
-        keep = out_ray < num_rays
-        tl.store(sums_ptr + out_ray * width + cols, tl.reduce(mine[:, None] * hf, 0, _sum_combine), mask=keep)
-        tl.store(totals_ptr + out_ray, tl.reduce(mine, 0, _sum_combine), mask=keep)
+    # Each ray's weights as a row of A [rays, rows] (zero elsewhere), divided by the row's largest: the weighted sums
+    # are one product A h on the tensor cores, in h's dtype with float32 accumulation (the torch route's bmm).
+    ray_ids = tl.arange(0, block_rays)
+    mine = tl.where(ray_of_row[None, :] == ray_ids[:, None], a[None, :], 0.0)
+    mine = mine / tl.maximum(tl.reduce(mine, 1, _elementwise_max), 1e-30)[:, None]
+    sums = tl.dot(mine.to(h.dtype), h)
+    out_ray = first_ray + ray_ids
+    keep = (ray_ids < rays_per_block) & (out_ray < num_rays)
+    tl.store(sums_ptr + out_ray[:, None] * width + cols[None, :], sums, mask=keep[:, None])
+    tl.store(totals_ptr + out_ray, tl.reduce(mine, 1, _sum_combine), mask=keep)

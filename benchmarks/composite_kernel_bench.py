@@ -1,0 +1,113 @@
+"""The CLIP composite's tail on a GPU (issue 25): the torch route (last hidden layer as a cuBLAS matmul, the Gram
+norms kernel, a half-precision bmm) against ``vqff_ns.kernels.heads.composite_tail`` at each launch configuration,
+on one pass of vqff-lerf's export render (5 scales x 32768 rays x 24 samples x 256 wide, float16), with each
+result's min cosine to the float64 definition on a subset of rays.
+
+    python benchmarks/composite_kernel_bench.py --output out/composite_kernel_bench.json
+
+Prints ``BEST=rows,warps,stages`` last (the fastest configuration that ran), for ``VQFF_COMPOSITE_BLOCKS``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+
+from vqff_ns.kernels.heads import composite_tail, gram_quadratic_form
+
+CONFIGS = [(128, 8, 2), (128, 8, 1), (128, 4, 2), (64, 4, 2), (64, 8, 2), (64, 4, 3), (32, 4, 2)]
+
+
+def torch_route(x, weights, gram, gram_bias, bias_sq, hidden):
+    """``clip_composite``'s route without the fused kernel (Triton norms, bmm in float16)."""
+    rays, samples = weights.shape
+    h = torch._addmm_activation(hidden[1], x, hidden[0])
+    squared = gram_quadratic_form(h, gram, gram_bias, "auto") + bias_sq
+    norms = squared.clamp_min(1e-24).sqrt().view(-1, rays, samples)
+    a = weights[None].float() / norms
+    a = a / a.amax(dim=-1, keepdim=True).clamp_min(1e-30)
+    summed = torch.bmm(a.view(-1, 1, samples).to(x.dtype), h.view(-1, samples, h.shape[1])).view(-1, h.shape[1])
+    return summed.float(), a.sum(dim=-1).view(-1)
+
+
+def time_ms(fn, repeats: int) -> float:
+    fn()
+    torch.cuda.synchronize()
+    start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+    best = float("inf")
+    for _ in range(repeats):
+        start.record()
+        fn()
+        end.record()
+        torch.cuda.synchronize()
+        best = min(best, start.elapsed_time(end))
+    return best
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--groups", type=int, default=5)
+    parser.add_argument("--rays", type=int, default=32768)
+    parser.add_argument("--samples", type=int, default=24)
+    parser.add_argument("--width", type=int, default=256)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--output", type=Path, required=True)
+    args = parser.parse_args()
+    g = torch.Generator(device="cuda").manual_seed(0)
+    dev, w = "cuda", args.width
+    x = torch.randn(args.groups * args.rays * args.samples, w, generator=g, device=dev).relu_().half()
+    weights = torch.rand(args.rays, args.samples, generator=g, device=dev) ** 4
+    out_w, out_b = torch.randn(512, w, generator=g, device=dev) / w**0.5, torch.randn(512, generator=g, device=dev)
+    hidden_w = (torch.randn(w, w, generator=g, device=dev) / w**0.5).half()
+    hidden = (hidden_w, (torch.randn(w, generator=g, device=dev) / 4).half())
+    gram, gram_bias = (out_w.T @ out_w).half(), (2 * out_w.T @ out_b).half()
+    bias_sq = out_b.square().sum()
+
+    # The definition in float64 on the first 2000 rays of the first group.
+    n = 2000
+    h = (x[: n * args.samples].double() @ hidden[0].double() + hidden[1].double()).relu()
+    norms = (h @ out_w.double().T + out_b.double()).norm(dim=-1).view(n, args.samples)
+    a = weights[:n].double() / norms
+    a = a / a.amax(dim=-1, keepdim=True)
+    exact = (a[..., None] * h.view(n, args.samples, w)).sum(1)
+
+    def min_cosine(sums):
+        return float(torch.nn.functional.cosine_similarity(sums[:n].double(), exact, dim=-1).min())
+
+    report = {"device": torch.cuda.get_device_name(), "shape": vars(args) | {"output": str(args.output)}, "runs": []}
+    sums, _ = torch_route(x, weights, gram, gram_bias, bias_sq, hidden)
+    report["runs"].append(
+        {
+            "route": "torch (cuBLAS + Gram kernel + bmm)",
+            "ms": time_ms(lambda: torch_route(x, weights, gram, gram_bias, bias_sq, hidden), args.repeats),
+            "min_cosine": min_cosine(sums),
+        }
+    )
+    best = None
+    for config in CONFIGS:
+        entry = {"route": "composite_tail", "config": config}
+        try:
+            sums, _ = composite_tail(x, weights, gram, gram_bias, bias_sq, hidden, "triton", blocks=[config])
+            entry["min_cosine"] = min_cosine(sums)
+            entry["ms"] = time_ms(
+                lambda c=config: composite_tail(x, weights, gram, gram_bias, bias_sq, hidden, "triton", blocks=[c]),
+                args.repeats,
+            )
+            if best is None or entry["ms"] < best[1]:
+                best = (config, entry["ms"])
+        except Exception as error:  # a configuration this GPU cannot run
+            entry["error"] = f"{type(error).__name__}: {str(error)[:200]}"
+        report["runs"].append(entry)
+        print(json.dumps(entry), flush=True)
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    args.output.write_text(json.dumps(report, indent=2))
+    print(json.dumps(report["runs"][0]))
+    if best is not None:
+        print("BEST=" + ",".join(map(str, best[0])))
+
+
+if __name__ == "__main__":
+    main()
