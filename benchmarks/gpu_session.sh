@@ -57,9 +57,9 @@ speed)
     # Issue 25, one call (~8 min on an H100): the gpu preset (60 views 240x320, 30 CLIP scales + DINO) trained
     # SPEED_ITERS iterations with each kernel backend (the same seed and scene), held-out cosine of both; the Triton
     # run's render profiled and guarded; its export with the baseline and the new path; the lossless preset.
-    timeout 120 python3 -m pytest -q -p no:cacheprovider tests/test_kernels.py tests/test_lerf_render_fast.py \
-        tests/test_local.py tests/test_kmeans.py -m gpu \
-        >"$OUT/kernel_tests.log" 2>&1; tail -3 "$OUT/kernel_tests.log"
+    [ -n "${SKIP_KERNEL_TESTS:-}" ] || { timeout 120 python3 -m pytest -q -p no:cacheprovider tests/test_kernels.py \
+        tests/test_lerf_render_fast.py tests/test_local.py tests/test_kmeans.py -m gpu \
+        >"$OUT/kernel_tests.log" 2>&1; tail -3 "$OUT/kernel_tests.log"; }
     # The composite kernel's launch configurations timed on this GPU; the fastest is used for the rest of the stage.
     if [ -z "${SKIP_COMPOSITE_BENCH:-}" ]; then
         best=$(timeout 120 python3 benchmarks/composite_kernel_bench.py --output "$OUT/composite_kernel_bench.json" \
@@ -82,6 +82,7 @@ speed)
     [ -n "${SKIP_QUANT_PROFILE:-}" ] || timeout "${QUANT_PROFILE_TIMEOUT_S:-120}" python3 \
         benchmarks/quantize_stage_profile.py --load-config "$cfg" --output "$OUT/quantize_stage_profile.json" \
         2>"$OUT/quantize_profile.log" | cut -c1-400
+    [ -n "${SKIP_EXPORTS:-}" ] && { (cd "$OUT" && tar cf logs.tar ./*.log && rm -f ./*.log); exit 0; }
     timeout "${EXPORT_TIMEOUT_S:-150}" python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 \
         --render-frames 4 --feature-render-paths ${EXPORT_PATHS:-reference:torch fused:triton} --presets paper \
         --work-dir /tmp/export_lerf --output "$OUT/export_lerf_gpu.json" --quiet 2>"$OUT/export_lerf.log" | tail -6
