@@ -35,7 +35,7 @@ from vqff_ns.eval.metrics import object_queries
 from vqff_ns.eval.sources import synthetic_source
 from vqff_ns.io import write_atomic
 from vqff_ns.quantize.config import paper_preset
-from vqff_ns.quantize.quantizer import FeatureSetInfo, FrameInput, QuantizerConfig, quantize_frames
+from vqff_ns.quantize.quantizer import FeatureSetInfo, FrameInput, FrameSource, QuantizerConfig, quantize_frames
 from vqff_ns.quantize.superpixels import SuperpixelConfig, patch_size_for_segments
 from vqff_ns.query.baseline import query_by_rendering
 from vqff_ns.query.masks import QueryEngine
@@ -61,7 +61,7 @@ def sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-class StreamedScene:
+class StreamedScene(FrameSource):
     """The synthetic scene streamed into the quantizer (``ns-vqff eval``'s synthetic source); while each frame's maps
     exist, the object-mask queries are answered on them the LERF way (``query_by_rendering``: the uncompressed
     baseline, timed) and the sampled frames' maps are kept for fidelity. Measurement only: the source, the query and

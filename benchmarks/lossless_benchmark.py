@@ -43,7 +43,7 @@ from vqff_ns.eval.metrics import generic_negatives
 from vqff_ns.io import write_atomic
 from vqff_ns.quantize.kmeans import KMeansConfig
 from vqff_ns.quantize.local import decoded_cosine, superpixel_feature_weights
-from vqff_ns.quantize.quantizer import FeatureSetInfo, FrameInput, QuantizerConfig, quantize_frames
+from vqff_ns.quantize.quantizer import FeatureSetInfo, FrameInput, FrameSource, QuantizerConfig, quantize_frames
 from vqff_ns.quantize.stages import QUANTIZER_PRESETS
 from vqff_ns.query.baseline import query_maps
 from vqff_ns.query.masks import QueryEngine
@@ -168,7 +168,7 @@ class Scene:
         return mask if frame_counts(mask, min_pixels=MIN_FEATURE_PIXELS * self.downscale**2) else None
 
 
-class Source:
+class Source(FrameSource):
     """quantize_frames' frame source; on the first pass it also scores the uncompressed maps, and it keeps the
     sampled frames' maps until their batch is scored for fidelity."""
 

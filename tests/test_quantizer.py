@@ -6,7 +6,7 @@ from vqff_ns import VQFeatureField
 from vqff_ns.data.precomputed import PrecomputedFeatures
 from vqff_ns.eval.masks import mask_iou
 from vqff_ns.eval.metrics import dense_query
-from vqff_ns.quantize.quantizer import FeatureSetInfo, QuantizerConfig, quantize_frames
+from vqff_ns.quantize.quantizer import FeatureSetInfo, FrameSource, QuantizerConfig, quantize_frames
 from vqff_ns.quantize.stages import quantize_batch
 from vqff_ns.quantize.superpixels import SuperpixelConfig, patch_size_for_segments
 from vqff_ns.query.masks import QueryEngine
@@ -109,13 +109,13 @@ def test_resume_gives_the_same_file(synthetic_dir, tmp_path):
 def test_superpixels_ahead_on_threads_give_the_same_file(synthetic_dir, tmp_path):
     scene_dir, _ = synthetic_dir
     inline_path = tmp_path / "inline.vqff"
-    quantize_scene(scene_dir, inline_path)  # a bound method: no superpixel_input, superpixels inline
+    quantize_scene(scene_dir, inline_path)  # a bound method: a source offering nothing ahead, superpixels inline
 
     source = PrecomputedFeatures(scene_dir / "images", scene_dir / "features", set_name="gt")
     info = {"gt": FeatureSetInfo(scales=[float(v) for v in range(source.num_scales)])}
     events = []
 
-    class Recording:
+    class Recording(FrameSource):
         def __init__(self, size=None):
             self.size = size
 
@@ -175,7 +175,7 @@ def test_superpixels_ahead_at_the_image_resolution_give_the_same_file(synthetic_
         }
         return FrameInput(frame.name, frame.image, features, frame.camera_to_world)
 
-    class Ahead:
+    class Ahead(FrameSource):
         def superpixel_input(self, i):
             return source.superpixel_input(i)[0], half
 
@@ -202,7 +202,7 @@ def test_superpixels_ahead_at_the_image_resolution_give_the_same_file(synthetic_
     assert vqff.image_size == (source.height, source.width) and vqff.feature_map_size == half
 
 
-class _OrderRecorder:
+class _OrderRecorder(FrameSource):
     """Records renders, superpixel partitions (with their thread) and local stages of a quantization. A partition
     of a frame that is not its batch's last waits until the next frame has been rendered, so that "the superpixels
     run while the next frame renders" is observable without timing."""
@@ -210,11 +210,12 @@ class _OrderRecorder:
     def __init__(self, source, monkeypatch, offer_ahead: bool):
         import threading
 
-        from vqff_ns.quantize import quantizer, stages
+        from vqff_ns.quantize import runner, stages
 
         self.source, self.events, self.index_of = source, [], {}
+        self.offer_ahead = offer_ahead
         self.rendered = [threading.Event() for _ in range(len(source))]
-        partition, local = stages.frame_partition, quantizer.local_stage
+        partition, local = stages.frame_partition, runner.local_stage
 
         def slow_partition(image, size, config, guide=None):
             self.events.append(("superpixels", threading.current_thread().name))
@@ -228,11 +229,11 @@ class _OrderRecorder:
             return local(frame, *args, **kwargs)
 
         monkeypatch.setattr(stages, "frame_partition", slow_partition)
-        monkeypatch.setattr(quantizer, "local_stage", recording_local)
-        if offer_ahead:
-            self.superpixel_input = self._superpixel_input
+        monkeypatch.setattr(runner, "local_stage", recording_local)
 
-    def _superpixel_input(self, i):
+    def superpixel_input(self, i):
+        if not self.offer_ahead:
+            return None
         image, size = self.source.superpixel_input(i)
         self.index_of[id(image)] = i
         return image, size
@@ -309,15 +310,15 @@ def test_a_render_error_frees_the_frame_held_for_overlap(synthetic_dir, tmp_path
     import gc
     import weakref
 
-    from vqff_ns.quantize import quantizer
+    from vqff_ns.quantize import runner
 
-    local, quantized = quantizer.local_stage, []
+    local, quantized = runner.local_stage, []
 
     def recording_local(frame, *args, **kwargs):
         quantized.append(frame.name)
         return local(frame, *args, **kwargs)
 
-    monkeypatch.setattr(quantizer, "local_stage", recording_local)
+    monkeypatch.setattr(runner, "local_stage", recording_local)
     scene_dir, _ = synthetic_dir
     source, info = _gt_source(scene_dir)
     held = []

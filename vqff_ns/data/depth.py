@@ -20,6 +20,7 @@ from jaxtyping import Float
 from numpy import ndarray
 
 from vqff_ns.errors import InputError
+from vqff_ns.quantize.source import FrameSource
 from vqff_ns.quantize.stages import FrameInput
 
 DepthType = Literal["z", "ray"]
@@ -101,8 +102,8 @@ def ray_depth_from_z(z: Float[ndarray, "h w"], intrinsics: tuple[float, float, f
     return z * np.sqrt(1.0 + x[None, :] ** 2 + y[:, None] ** 2)
 
 
-class DepthFrames:
-    """A frame source with each frame's depth and camera added (``quantize_frames``'s :data:`FrameSource`).
+class DepthFrames(FrameSource):
+    """A frame source with each frame's depth and camera added; the superpixel images ahead are the source's.
 
     Args:
         source: the frames (``PrecomputedFeatures``), with ``frame_names``.
@@ -113,7 +114,12 @@ class DepthFrames:
     """
 
     def __init__(
-        self, source, depth_dir: Path, cameras: dict[str, PinholeCamera], depth_type: DepthType = "z", depth_scale=1.0
+        self,
+        source: FrameSource,
+        depth_dir: Path,
+        cameras: dict[str, PinholeCamera],
+        depth_type: DepthType = "z",
+        depth_scale=1.0,
     ) -> None:
         self.source = source
         self.depth_dir = Path(depth_dir)
@@ -140,7 +146,13 @@ class DepthFrames:
     def __len__(self) -> int:
         return len(self.frame_names)
 
-    def __getattr__(self, name: str) -> Any:  # superpixel_input, drop_superpixel_inputs, sizes: the source's
+    def superpixel_input(self, i: int) -> tuple[ndarray, tuple[int, int]] | None:
+        return self.source.superpixel_input(i)
+
+    def drop_superpixel_inputs(self) -> None:
+        self.source.drop_superpixel_inputs()
+
+    def __getattr__(self, name: str) -> Any:  # sizes, images: the source's
         if name == "source":
             raise AttributeError(name)
         return getattr(self.source, name)

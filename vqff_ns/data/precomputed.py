@@ -20,6 +20,7 @@ from numpy import ndarray
 from vqff_ns.errors import FormatError, InputError
 from vqff_ns.io import IMAGE_SUFFIXES, image_size, load_image, open_feature_map
 from vqff_ns.quantize.quantizer import FrameInput
+from vqff_ns.quantize.source import FrameSource
 
 ASPECT_TOLERANCE = 0.05
 """Relative difference of aspect ratios (H/W) tolerated between feature maps and images, on top of the rounding of
@@ -42,8 +43,9 @@ def list_images(images_dir: Path) -> list[Path]:
 
 
 @dataclass
-class PrecomputedFeatures:
-    """Pairs images with their feature files and loads them frame by frame.
+class PrecomputedFeatures(FrameSource):
+    """Pairs images with their feature files and loads them frame by frame (a :class:`FrameSource` that gives each
+    image ahead of its maps).
 
     Args:
         images_dir: folder of RGB images.

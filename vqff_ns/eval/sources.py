@@ -21,11 +21,12 @@ import numpy as np
 
 from vqff_ns.export.exporter import FieldFrameSource  # nerfstudio itself loads only inside load_run
 from vqff_ns.quantize.quantizer import FeatureSetInfo, FrameInput
+from vqff_ns.quantize.source import FrameSource
 from vqff_ns.runs import load_run
 
 
 @dataclass
-class EvalSource:
+class EvalSource(FrameSource):
     """Frames of the original maps, with what they are and how long making them took."""
 
     kind: Literal["synthetic", "precomputed", "rendered"]
@@ -44,10 +45,10 @@ class EvalSource:
     """Frames loaded so far."""
     extra: dict[str, Any] = field(default_factory=dict)
     """Source-specific handles (the synthetic scene, the pipeline)."""
-    ahead: Any = None
-    """What ``load`` reads from, when it offers superpixel images ahead of the maps (``superpixel_input``, see
-    :data:`vqff_ns.quantize.quantizer.FrameSource`): then re-quantizing from this source computes superpixels on the
-    quantizer's threads, as ``ns-vqff export`` and ``quantize`` do."""
+    ahead: FrameSource | None = None
+    """What ``load`` reads from, when it offers superpixel images ahead of the maps
+    (:meth:`~vqff_ns.quantize.source.FrameSource.superpixel_input`): then re-quantizing from this source computes
+    superpixels on the quantizer's threads, as ``ns-vqff export`` and ``quantize`` do."""
 
     @property
     def num_frames(self) -> int:
@@ -65,18 +66,16 @@ class EvalSource:
         return self.frame(i)
 
     def superpixel_input(self, i: int) -> tuple[np.ndarray, tuple[int, int]] | None:
-        offer = getattr(self.ahead, "superpixel_input", None)
-        if offer is None:
+        if self.ahead is None:
             return None
         t = time.perf_counter()
-        given = offer(i)
+        given = self.ahead.superpixel_input(i)
         self.seconds += time.perf_counter() - t
         return given
 
     def drop_superpixel_inputs(self) -> None:
-        drop = getattr(self.ahead, "drop_superpixel_inputs", None)
-        if drop is not None:
-            drop()
+        if self.ahead is not None:
+            self.ahead.drop_superpixel_inputs()
 
 
 def synthetic_source(scene, feature_device: str = "cpu", set_name: str = "clip") -> EvalSource:

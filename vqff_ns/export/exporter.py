@@ -43,7 +43,7 @@ from vqff_ns.distributed import DistributedContext, current
 from vqff_ns.errors import InputError
 from vqff_ns.identity import SCENE_KEY
 from vqff_ns.models.protocol import FeatureFieldModel, as_feature_field
-from vqff_ns.quantize.quantizer import FeatureSetInfo, FrameInput, QuantizerConfig, quantize_frames
+from vqff_ns.quantize.quantizer import FeatureSetInfo, FrameInput, FrameSource, QuantizerConfig, quantize_frames
 from vqff_ns.runs import load_run
 from vqff_ns.vqff import VQFeatureField
 
@@ -149,7 +149,7 @@ def _to_uint8(rgb: Float[Tensor, "H W 3"]) -> UInt8[ndarray, "H W 3"]:
     return (rgb.detach().clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
 
 
-class FieldFrameSource:
+class FieldFrameSource(FrameSource):
     """Renders frame i of a loaded pipeline: RGB for superpixels and the feature maps of every set.
 
     Args:

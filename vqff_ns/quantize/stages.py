@@ -50,6 +50,7 @@ __all__ = [  # the settings live in quantize/config.py; imported from here too
     "FeatureSetInfo",
     "FrameInput",
     "LocalFrame",
+    "Partition",
     "QuantizedBatch",
     "QuantizerConfig",
     "assemble",
@@ -159,17 +160,34 @@ def frame_partition(
     return compute_superpixels(image, config.superpixels, size=target, guide=guide)
 
 
+@dataclass(frozen=True, eq=False)
+class Partition:
+    """A frame's local quantization regions computed from its image alone (:func:`frame_partition_ahead`), for
+    :func:`local_stage` to use when the frame's feature maps arrive."""
+
+    labels: Int[ndarray, "H W"]
+    """Superpixel (or patch) id of each label-map pixel."""
+    segments: int
+    """Number of regions."""
+    weights: SuperpixelWeights | None
+    """:func:`~vqff_ns.quantize.local.superpixel_feature_weights` when the labels are finer than the feature maps."""
+    feature_size: tuple[int, int]
+    """(h, w) of the feature maps it was computed for (what the source announced); :func:`local_stage` checks the
+    frame's real maps against it."""
+
+
 def frame_partition_ahead(
     image: UInt8[ndarray, "H0 W0 3"], size: tuple[int, int], config: QuantizerConfig
-) -> tuple[Int[ndarray, "H W"], int, SuperpixelWeights | None]:
+) -> Partition:
     """:func:`frame_partition` plus, for label maps finer than the feature maps, their
     :func:`~vqff_ns.quantize.local.superpixel_feature_weights` (on the CPU): all of a frame's local quantization that
-    needs only its image, for worker threads ahead of its feature maps (``quantizer.quantize_frames``)."""
+    needs only its image, for worker threads ahead of its feature maps (``quantize.runner.BatchRunner``)."""
+    size = (int(size[0]), int(size[1]))
     labels, segments = frame_partition(image, size, config)
     weights = None
-    if tuple(labels.shape) != tuple(size):
+    if tuple(labels.shape) != size:
         weights = superpixel_feature_weights(labels, segments, size, config.upsample_weights)
-    return labels, segments, weights
+    return Partition(labels, segments, weights, size)
 
 
 def partition_needs_features(config: QuantizerConfig) -> bool:
@@ -234,14 +252,14 @@ def local_stage(
     frame: FrameInput,
     config: QuantizerConfig,
     expected_sets: Sequence[str] | None = None,
-    partition: Future | None = None,
+    partition: Partition | Future[Partition] | None = None,
 ) -> LocalFrame:
     """Superpixels and local quantization of one frame; afterwards its feature maps can be freed.
 
-    ``partition``: a future of the frame's :func:`frame_partition_ahead` (labels, segments, weights) computed
-    elsewhere (:func:`quantize_frames` runs them on worker threads while frames render); its "superpixels" time is
-    then the time spent waiting for it. If it was computed for another feature-map size than the frame's (the
-    future's ``feature_size``, what the source announced), the partition is recomputed here with a warning.
+    ``partition``: the frame's :func:`frame_partition_ahead`, or a future of it computed elsewhere (the batch runner
+    runs them on worker threads while frames render); its "superpixels" time is then the time spent waiting for it.
+    If it was computed for another feature-map size than the frame's (its ``feature_size``, what the source
+    announced), the partition is recomputed here with a warning (the file is the same, only slower).
     """
     size = check_frame(frame, expected_sets)
     label_size = config.label_size(np.asarray(frame.image).shape[:2], size)
@@ -257,10 +275,11 @@ def local_stage(
     if partition is None:
         labels, segments = frame_partition(frame.image, size, config, guide)
     else:
-        labels, segments, weights = partition.result()
-        # The feature-map size the source announced ahead (quantize_frames records it on the future); with labels at
-        # the image's resolution a wrong guess changes the weights, not the label shape.
-        claimed = tuple(getattr(partition, "feature_size", labels.shape))
+        if isinstance(partition, Future):
+            partition = partition.result()
+        labels, segments, weights = partition.labels, partition.segments, partition.weights
+        # With labels at the image's resolution a wrong feature-map size changes the weights, not the label shape.
+        claimed = tuple(partition.feature_size)
         if tuple(labels.shape) != tuple(label_size) or claimed != tuple(size):
             ahead = claimed if tuple(labels.shape) == tuple(label_size) else tuple(labels.shape)
             warnings.warn(  # the source guessed the feature-map size wrong: redo it here
