@@ -165,7 +165,7 @@ def run_job(
     """Quantizes this rank's unfinished batches of ``job`` with a :class:`BatchRunner`, writes each as a shard and
     reports it to ``on_batch``, then to ``progress`` (None: no report); rank 0 assembles the file and returns it, the
     other ranks None. The arguments are :func:`quantize_frames`'s."""
-    progress = progress or QuantizeProgress()
+    progress = QuantizeProgress() if progress is None else progress
     ctx = distributed or current()
     config = job.config
     run_config = replace(config, device=str(ctx.device(config.device))) if ctx.is_distributed else config
