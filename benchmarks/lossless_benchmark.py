@@ -73,7 +73,8 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 def _replace(config: QuantizerConfig, n_superpixels: int | None = None, **changes) -> QuantizerConfig:
     sp = config.superpixels
-    sp_changes = {k: changes.pop(k) for k in ("feature_components", "feature_weight", "compactness") if k in changes}
+    keys = ("feature_components", "feature_weight", "compactness", "split_fraction", "split_variance")
+    sp_changes = {k: changes.pop(k) for k in keys if k in changes}
     if n_superpixels is not None:
         sp_changes["n_superpixels"] = n_superpixels
     return dataclasses.replace(config, superpixels=dataclasses.replace(sp, **sp_changes), **changes)
@@ -97,6 +98,15 @@ def rows(n: int) -> dict[str, QuantizerConfig]:
         f"1/2 image res., {2 * n} superpixels, alpha 0.025": _replace(image, 2 * n, alpha=0.025, label_downscale=2),
         "the lossless preset (row 7 with k-means|| seeding)": _replace(QUANTIZER_PRESETS["lossless"], 2 * n),
         "paper, k-means|| seeding": _replace(paper, n, kmeans=KMeansConfig(init="kmeans||")),
+        "lossless + splitting, fraction 0.5 (SLIC 2/3 of the count)": _replace(
+            QUANTIZER_PRESETS["lossless"], 2 * n, split_fraction=0.5
+        ),
+        "lossless + splitting, fraction 0.25 (SLIC 4/5 of the count)": _replace(
+            QUANTIZER_PRESETS["lossless"], 2 * n, split_fraction=0.25
+        ),
+        f"lossless, {3 * n} superpixels + splitting 0.5": _replace(
+            QUANTIZER_PRESETS["lossless"], 3 * n, split_fraction=0.5
+        ),
     }
 
 
@@ -320,6 +330,13 @@ def main() -> None:
     )
     parser.add_argument("--num-frames", type=int, default=None, help="override the preset's frame counts")
     parser.add_argument("--feature-dim", type=int, default=None, help="override the preset's feature dimension")
+    parser.add_argument(
+        "--feature-downscale",
+        type=int,
+        default=None,
+        help="images at this many times the features (the preset's feature size kept; 1: images = features, where "
+        "label resolution cannot help)",
+    )
     parser.add_argument("--workers", type=int, default=None, help="threads/processes for superpixels and rendering")
     parser.add_argument("--workdir", type=Path, default=Path("bench_out"))
     parser.add_argument("--output", type=Path, default=None)
@@ -353,6 +370,11 @@ def main() -> None:
         config = dict(preset[kind])
         if args.num_frames:
             config["num_frames"] = args.num_frames
+        if args.feature_downscale:
+            f0, f = config["feature_downscale"], args.feature_downscale
+            config["image_height"] = config["image_height"] // f0 * f
+            config["image_width"] = config["image_width"] // f0 * f
+            config["feature_downscale"] = f
         t = time.perf_counter()
         scene = Scene(kind, config, preset["feature_dim"], args.device, workers)
         render_s = time.perf_counter() - t

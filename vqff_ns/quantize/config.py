@@ -112,6 +112,8 @@ class QuantizerConfig:
         cannot work is refused (:meth:`check_frame_size`). Also returns what a default gave way to, by setting
         (``{"n_superpixels": {"asked": None, "default": 2048, "used": 768, "label_size": [24, 32]}}``; empty when
         nothing did): what the file records as ``metadata["adapted_defaults"]``."""
+        if self.superpixels.split_fraction and self.local_quantizer == "superpixel":
+            _require_split_hook()
         superpixels, adapted = self.superpixels.fitted(height, width, self.superpixel_resolution)
         config = self if superpixels is self.superpixels else replace(self, superpixels=superpixels)
         config.check_frame_size(height, width)
@@ -152,7 +154,12 @@ _LEGACY_VALUES: dict[str, Any] = {
     "deterministic": True,
 }
 """QuantizerConfig fields newer than the paper preset, with the value that reproduces the files made before them."""
-_LEGACY_SUPERPIXEL_VALUES: dict[str, Any] = {"feature_components": 0, "feature_weight": 10.0}
+_LEGACY_SUPERPIXEL_VALUES: dict[str, Any] = {
+    "feature_components": 0,
+    "feature_weight": 10.0,
+    "split_fraction": 0.0,
+    "split_variance": 0.0,
+}
 _KMEANS_PARALLEL_KEYS = ("parallel_rounds", "parallel_oversampling")
 
 
@@ -173,6 +180,20 @@ def quantizer_config_from_dict(data: dict[str, Any] | None, device: str | None =
         return QuantizerConfig(superpixels=SuperpixelConfig(**superpixels), kmeans=KMeansConfig(**kmeans), **fields)
     except TypeError as e:
         raise ValueError(f"the recorded quantization settings are not understood ({e})") from None
+
+
+def _require_split_hook() -> None:
+    """Superpixel splitting runs in the local stage (:func:`vqff_ns.quantize.split.split_partition`): quantizing with
+    it is refused where this build's local stage does not call it, rather than recorded in a file it was not applied
+    to (a file's record that has it still reads)."""
+    from vqff_ns.quantize import stages  # stages imports this module; reached only with splitting asked for
+
+    if getattr(stages, "split_partition", None) is None:
+        raise InputError(
+            "superpixel splitting (split_fraction > 0) is not wired into this build's local stage "
+            "(vqff_ns/quantize/stages.py local_stage must call vqff_ns.quantize.split.split_partition): leave "
+            "split_fraction at 0"
+        )
 
 
 def _is_int(value: Any) -> bool:

@@ -59,6 +59,14 @@ class SuperpixelConfig:
     feature_weight: float = 10.0
     """Weight of the feature components against colour: each component is scaled to this standard deviation in
     CIELAB units (L spans 0-100)."""
+    split_fraction: float = 0.0
+    """Splitting high-variance superpixels (``vqff_ns.quantize.split``): SLIC makes n_superpixels / (1 + this)
+    superpixels, then up to this fraction of them, those whose features vary most (pixels x the mean over scales of
+    1 - |spherical mean|), are split in two by a 2-means on their features (so a superpixel across an edge the colour
+    does not show stops averaging two objects); the total stays about n_superpixels. 0 (default): off."""
+    split_variance: float = 0.0
+    """With split_fraction: only superpixels whose variance (1 - |spherical mean|, averaged over scales; 0 to 1)
+    exceeds this are split (0: the fraction alone decides)."""
 
     def __post_init__(self) -> None:
         if self.backend not in ("auto", "skimage", "fast-slic"):
@@ -77,6 +85,11 @@ class SuperpixelConfig:
             raise InputError("feature-aware superpixels (feature_components > 0) need the 'skimage' backend")
         if not np.isfinite(self.feature_weight) or self.feature_weight <= 0:
             raise InputError(f"feature_weight must be a finite number > 0, got {self.feature_weight!r}")
+        for name, value in (("split_fraction", self.split_fraction), ("split_variance", self.split_variance)):
+            if isinstance(value, bool) or not isinstance(value, int | float | np.number) or not 0 <= value < 1:
+                raise InputError(
+                    f"{name} (--{name.replace('_', '-')}) must be a number in [0, 1) (0: off), got {value!r}"
+                )
 
     def fitted(
         self, height: int, width: int, resolution: LabelResolution = "features"
@@ -190,6 +203,9 @@ def compute_superpixels(
         h, w = size or image.shape[:2]
         n = config.n_superpixels or min(DEFAULT_SUPERPIXELS["features"], int(h) * int(w))
         config = replace(config, n_superpixels=n, compactness=config.compactness or DEFAULT_COMPACTNESS["features"])
+    if config.split_fraction:  # SLIC makes n / (1 + fraction); the split adds up to the rest (the count asked)
+        n_slic = max(1, round(config.n_superpixels / (1.0 + config.split_fraction)))
+        config = replace(config, n_superpixels=n_slic)
     if image.dtype != np.uint8:
         if np.issubdtype(image.dtype, np.floating) and not np.isfinite(image).all():
             raise InputError("the RGB image for superpixels has NaN/Inf values; give a finite image in [0, 1]")

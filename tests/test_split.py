@@ -1,0 +1,192 @@
+"""Splitting high-variance superpixels (issue 26, item 1): a superpixel across an edge its features show and its colour
+does not is split along the features; on a pan scene with images no larger than the features (label resolution
+cannot help) it closes most of the gap to the uncompressed maps. Settings are recorded, read back and checked."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from vqff_ns.errors import InputError
+from vqff_ns.eval.masks import frame_counts, upsampled_iou
+from vqff_ns.quantize import stages
+from vqff_ns.quantize.config import QUANTIZER_PRESETS, QuantizerConfig, quantizer_config_from_dict
+from vqff_ns.quantize.local import decode_local, local_quantize
+from vqff_ns.quantize.split import split_partition, split_superpixels
+from vqff_ns.quantize.superpixels import SuperpixelConfig
+from vqff_ns.query.baseline import query_maps
+from vqff_ns.synthetic.pan import PanScene, PanSceneConfig
+
+HOOKED = getattr(stages, "split_partition", None) is split_partition
+"""Whether this build's local stage calls the split (one line in ``stages.local_stage``)."""
+N_SUPERPIXELS = 384  # 48x64 pixels: 8 per superpixel, the lossless preset's density at 120x160 (2048 of 19,200)
+GAIN_FLOOR = 0.08
+"""Least accepted IoU gain of splitting (fraction 0.5, the same superpixel count) over SLIC alone on the f = 1 pan
+scene below (scene negatives, local codebooks). Measured +0.146: uncompressed 0.963, SLIC 0.842, SLIC + split 0.988."""
+GAP_FLOOR = -0.02
+"""Lowest accepted gap of the split partition to the uncompressed maps there (the issue's goal; measured +0.025)."""
+
+
+def _two_halves(h: int, w: int, d: int = 4) -> torch.Tensor:
+    """[1, h, w, d] features: e0 on the left half, e1 on the right (what an object edge looks like)."""
+    x = torch.zeros(1, h, w, d)
+    x[0, :, : w // 2, 0] = 1.0
+    x[0, :, w // 2 :, 1] = 1.0
+    return x
+
+
+def test_a_superpixel_across_a_feature_edge_is_split_along_it():
+    labels = np.zeros((4, 6), dtype=np.int32)
+    labels[:, 4:] = 1  # superpixel 0 spans columns 0-3 (two features), superpixel 1 columns 4-5 (one feature)
+    x = _two_halves(4, 6)
+    out, s = split_superpixels(labels, 2, {"clip": x}, fraction=1.0)
+    assert s == 3
+    # Superpixel 0 splits at column 3 (the features' edge); superpixel 1 is uniform (variance 0) and stays whole.
+    assert len(np.unique(out[:, :3])) == 1 and len(np.unique(out[:, 3:4])) == 1 and out[0, 0] != out[0, 3]
+    assert np.all(out[:, 4:] == 1) and set(np.unique(out)) == {0, 1, 2}
+    # The split superpixel's variance was 1 - |(3 e0 + 1 e1) / 4| = 1 - sqrt(10) / 4; none remains.
+    codes = local_quantize(x, torch.from_numpy(out), s)
+    assert torch.allclose(decode_local(codes, torch.from_numpy(out)), x)
+
+
+def test_the_budget_and_the_variance_bound_pick_the_superpixels_split():
+    labels = np.repeat(np.arange(3, dtype=np.int32), 4)[None].repeat(2, axis=0)  # 2x12: three 2x4 superpixels
+    x = torch.zeros(1, 2, 12, 4)
+    x[0, :, :, 0] = 1.0
+    x[0, :, 3, :] = torch.tensor([0.0, 1.0, 0.0, 0.0])  # superpixel 0: 3 of 4 columns e0, 1 e1 (variance 0.209)
+    x[0, :, 6:8, :] = torch.tensor([0.0, 0.0, 1.0, 0.0])  # superpixel 1: half e0, half e2 (variance 0.293)
+    one, s1 = split_superpixels(labels, 3, {"clip": x}, fraction=0.1)  # ceil(0.3) = 1: the larger distortion
+    assert s1 == 4 and len(np.unique(one[:, 4:8])) == 2 and len(np.unique(one[:, :4])) == 1
+    both, s2 = split_superpixels(labels, 3, {"clip": x}, fraction=0.9)
+    assert s2 == 5 and len(np.unique(both[:, :4])) == 2 and np.all(both[:, 8:] == 2)
+    bound = 1.0 - math.sqrt(10) / 4 + 0.01  # just above superpixel 0's variance
+    bounded, s3 = split_superpixels(labels, 3, {"clip": x}, fraction=0.9, min_variance=bound)
+    assert s3 == 4 and np.array_equal(bounded, one)
+
+
+def test_finer_labels_split_on_the_feature_grid():
+    labels = np.zeros((8, 12), dtype=np.int32)  # one superpixel over labels at 2x the 4x6 features
+    out, s = split_superpixels(labels, 1, {"clip": _two_halves(4, 6)}, fraction=1.0)
+    assert s == 2 and len(np.unique(out[:, :6])) == 1 and len(np.unique(out[:, 6:])) == 1 and out[0, 0] != out[0, 6]
+
+
+def test_off_returns_the_partition_itself():
+    labels = np.zeros((4, 6), dtype=np.int32)
+    config = QUANTIZER_PRESETS["lossless"]
+    got = split_partition(labels, 1, None, {"clip": _two_halves(4, 6)}, config)
+    assert got[0] is labels and got[1] == 1 and got[2] is None
+
+
+@pytest.fixture(scope="module")
+def pan_f1():
+    """Images = features (f = 1): 48x64, small blobs; label resolution cannot help here."""
+    config = PanSceneConfig(
+        num_frames=4, image_height=48, image_width=64, feature_downscale=1, num_objects=8, feature_dim=32, seed=3
+    )
+    scene = PanScene(config)
+    return scene, [scene.features_tensor(i) for i in range(scene.num_frames)]
+
+
+def _local_iou(scene: PanScene, features, config: QuantizerConfig | None) -> float:
+    """Mean IoU (scene negatives, objects covering >= 20 pixels) of the query on the locally quantized maps
+    (superpixels, optional split, spherical means; the global codebook left out) or, with None, the maps."""
+    e = scene.embeddings
+    ious = []
+    for i, x in enumerate(features):
+        if config is not None:
+            labels, s = stages.frame_partition(scene.image(i), tuple(x.shape[1:3]), config)
+            labels, s, _ = split_partition(labels, s, None, {"clip": x}, config)
+            lt = torch.from_numpy(labels)
+            x = decode_local(local_quantize(x, lt, s), lt)
+        for k in range(1, scene.num_instances):
+            gt = scene.instance_ids(i) == k
+            if not frame_counts(gt, min_pixels=20):
+                continue
+            pos, neg = torch.from_numpy(e[k]), torch.from_numpy(np.delete(e, k, axis=0))
+            _, _, rel, _ = query_maps(x, pos, neg)
+            ious.append(upsampled_iou((rel > 0.5).numpy(), gt))
+    return float(np.mean(ious))
+
+
+def _with_split(fraction: float) -> QuantizerConfig:
+    base = QUANTIZER_PRESETS["lossless"]
+    sp = dataclasses.replace(base.superpixels, n_superpixels=N_SUPERPIXELS, split_fraction=fraction)
+    return dataclasses.replace(base, superpixels=sp)
+
+
+def test_splitting_closes_the_gap_where_images_equal_the_features(pan_f1, monkeypatch):
+    monkeypatch.setattr(stages, "split_partition", split_partition, raising=False)  # the hook, for fitted's check
+    scene, features = pan_f1
+    uncompressed = _local_iou(scene, features, None)
+    plain = _local_iou(scene, features, _with_split(0.0))
+    split = _local_iou(scene, features, _with_split(0.5))
+    print(f"IoU uncompressed {uncompressed:.3f}, SLIC {plain:.3f}, SLIC + split {split:.3f}")
+    assert split - plain >= GAIN_FLOOR
+    assert split - uncompressed >= GAP_FLOOR
+
+
+@pytest.mark.skipif(not HOOKED, reason="stages.local_stage does not call split_partition in this build (the hook)")
+def test_a_file_quantized_with_splitting_reads_back_with_its_settings(pan_f1, tmp_path):
+    from vqff_ns.quantize.quantizer import FeatureSetInfo, FrameInput, quantize_frames
+    from vqff_ns.vqff import VQFeatureField
+
+    scene, features = pan_f1
+    frames = [FrameInput(scene.frame_names[i], scene.image(i), {"clip": features[i]}) for i in range(len(features))]
+    config = dataclasses.replace(
+        QUANTIZER_PRESETS["lossless"],
+        superpixels=SuperpixelConfig(n_superpixels=N_SUPERPIXELS, split_fraction=0.5),
+        batch_size=2,
+    )
+    sets = {"clip": FeatureSetInfo(list(scene.scales))}
+    vqff = quantize_frames(lambda i: frames[i], len(frames), sets, config, tmp_path / "s.vqff", progress=False)
+    slic_only = SuperpixelConfig(n_superpixels=round(N_SUPERPIXELS / 1.5))  # what SLIC makes before the split
+    plain_config = dataclasses.replace(config, superpixels=slic_only)
+    plain = quantize_frames(lambda i: frames[i], len(frames), sets, plain_config, tmp_path / "p.vqff", progress=False)
+    loaded = VQFeatureField.load(tmp_path / "s.vqff")
+    assert np.array_equal(loaded.labels, vqff.labels)
+    recorded = quantizer_config_from_dict(loaded.metadata["quantization"])
+    assert recorded.superpixels.split_fraction == 0.5
+    # SLIC made 2/3 of the count, then at most half of its superpixels were split, each in two.
+    split_segments, slic_segments = ((v.superpixel_counts > 0).sum(1) for v in (vqff, plain))
+    assert np.all(split_segments > slic_segments) and np.all(split_segments <= np.ceil(1.5 * slic_segments))
+
+
+def test_the_settings_round_trip_through_the_file_record():
+    config = dataclasses.replace(
+        QUANTIZER_PRESETS["lossless"], superpixels=SuperpixelConfig(split_fraction=0.5, split_variance=0.1)
+    )
+    record = config.to_dict()
+    assert record["superpixels"]["split_fraction"] == 0.5 and record["superpixels"]["split_variance"] == 0.1
+    assert quantizer_config_from_dict(record) == config
+    # Off, the record has no split keys (files made before the option stay byte-identical) and reads back as off.
+    plain = QUANTIZER_PRESETS["lossless"].to_dict()
+    assert "split_fraction" not in plain["superpixels"] and "split_variance" not in plain["superpixels"]
+    assert quantizer_config_from_dict(plain).superpixels.split_fraction == 0.0
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("split_fraction", -0.1),
+        ("split_fraction", 1.0),
+        ("split_fraction", float("nan")),
+        ("split_fraction", True),
+        ("split_variance", 1.5),
+        ("split_variance", "0.1"),
+    ],
+)
+def test_bad_values_are_refused(field, value):
+    with pytest.raises(InputError, match=rf"{field} \(--{field.replace('_', '-')}\) must be a number in \[0, 1\)"):
+        SuperpixelConfig(**{field: value})
+
+
+def test_splitting_is_refused_where_the_local_stage_does_not_apply_it(monkeypatch):
+    monkeypatch.delattr(stages, "split_partition", raising=False)
+    config = QuantizerConfig(superpixels=SuperpixelConfig(split_fraction=0.5))  # a file's record still reads
+    with pytest.raises(InputError, match="not wired into this build's local stage"):
+        config.fitted(48, 64)
+    dataclasses.replace(config, local_quantizer="patch").fitted(48, 64)  # no superpixels, nothing to split
