@@ -21,6 +21,7 @@ from jaxtyping import Float, Int
 from numpy import ndarray
 from torch import Tensor
 
+from vqff_ns.quantize.config import QuantizerConfig
 from vqff_ns.quantize.local import SuperpixelWeights, nearest_cells, normalize, superpixel_feature_weights
 
 SPLIT_ITERATIONS = 3
@@ -147,7 +148,8 @@ def split_superpixels(
     ca, cb = [r[a] for r in rows], [r[b] for r in rows]
     side = torch.zeros(useg.numel(), dtype=torch.bool, device=device)
     for _ in range(SPLIT_ITERATIONS):
-        side = sum((r * (x[useg] - y[useg])).sum(1) for r, x, y in zip(rows, cb, ca, strict=True)) > 0
+        diff = [x - y for x, y in zip(cb, ca, strict=True)]  # gathered once per unit: (x - y)[u] = x[u] - y[u]
+        side = sum((r * g[useg]).sum(1) for r, g in zip(rows, diff, strict=True)) > 0
         ca, cb = centroids((~side).to(uw.dtype)), centroids(side.to(uw.dtype))
     # A superpixel whose 2-means left one side empty stays whole.
     moved = torch.bincount(useg[side], minlength=n)
@@ -166,10 +168,10 @@ def split_partition(
     segments: int,
     weights: SuperpixelWeights | None,
     features: dict[str, Float[Tensor, "M h w D"]],
-    config,
+    config: QuantizerConfig,
 ) -> tuple[Int[ndarray, "H W"], int, SuperpixelWeights | None]:
     """The local stage's hook: ``labels, segments, weights`` after :func:`split_superpixels` with ``config``'s
-    (a :class:`~vqff_ns.quantize.config.QuantizerConfig`) ``superpixels.split_fraction`` / ``split_variance``;
+    ``superpixels.split_fraction`` / ``split_variance``;
     unchanged (the same objects) when splitting is off or nothing was split; weights None when the labels changed
     (the local stage recomputes them for finer labels)."""
     sp = config.superpixels
