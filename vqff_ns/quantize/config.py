@@ -152,7 +152,12 @@ _LEGACY_VALUES: dict[str, Any] = {
     "deterministic": True,
 }
 """QuantizerConfig fields newer than the paper preset, with the value that reproduces the files made before them."""
-_LEGACY_SUPERPIXEL_VALUES: dict[str, Any] = {"feature_components": 0, "feature_weight": 10.0}
+_LEGACY_SUPERPIXEL_VALUES: dict[str, Any] = {
+    "feature_components": 0,
+    "feature_weight": 10.0,
+    "split_fraction": 0.0,
+    "split_variance": 0.0,
+}
 _KMEANS_PARALLEL_KEYS = ("parallel_rounds", "parallel_oversampling")
 
 

@@ -28,6 +28,7 @@ from vqff_ns.errors import InputError
 from vqff_ns.quantize.config import QUANTIZER_PRESETS, QuantizerConfig, quantizer_config_from_dict
 from vqff_ns.quantize.kmeans import KMeansConfig, num_clusters, spherical_kmeans
 from vqff_ns.quantize.local import SuperpixelWeights, local_quantize, superpixel_feature_weights
+from vqff_ns.quantize.split import split_partition
 from vqff_ns.quantize.superpixels import (
     compute_superpixels,
     feature_guide,
@@ -290,6 +291,8 @@ def local_stage(
             )
             labels, segments = frame_partition(frame.image, size, config, guide)
             weights = None
+    # Superpixel splitting (SuperpixelConfig.split_fraction; the partition itself when off).
+    labels, segments, weights = split_partition(labels, segments, weights, frame.features, config)
     t_sp = time.perf_counter() - t
     t = time.perf_counter()
     labels_t = torch.from_numpy(labels).to(device)
