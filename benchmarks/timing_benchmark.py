@@ -77,7 +77,8 @@ def query_vs_render(work: Path, field: str, iterations: int, device: str) -> dic
 def eqa(work: Path, device: str) -> dict:
     from vqff_ns.data.precomputed import PrecomputedFeatures
     from vqff_ns.encoders import OpenCLIPEncoderConfig
-    from vqff_ns.eqa.openeqa import run_eqa_batch
+    from vqff_ns.eqa.config import OutputConfig, SelectionConfig
+    from vqff_ns.eqa.openeqa import EQABatchConfig, run_eqa_batch
     from vqff_ns.quantize.config import paper_preset
     from vqff_ns.quantize.quantizer import FeatureSetInfo, quantize_frames
     from vqff_ns.quantize.superpixels import SuperpixelConfig
@@ -105,16 +106,12 @@ def eqa(work: Path, device: str) -> dict:
     ]
     (work / "questions.json").write_text(json.dumps(questions))
     t = time.perf_counter()
-    report = run_eqa_batch(
-        work / "questions.json",
-        work / "out",
+    config = EQABatchConfig(
         vqff_dir=work / "vqffs",
-        threshold=0.85,
-        min_area=0.02,
-        device=device,
-        frames="none",
-        contact_sheets=False,
+        selection=SelectionConfig(threshold=0.85, min_area=0.02, device=device),
+        output=OutputConfig(frames="none", contact_sheet=False),
     )
+    report = run_eqa_batch(work / "questions.json", work / "out", config)
     seconds = time.perf_counter() - t
     return {
         "case": "eqa",

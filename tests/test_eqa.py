@@ -13,6 +13,7 @@ Two settings differ from the paper's, both because of the test encoder and the t
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import socket
@@ -28,6 +29,7 @@ import tyro
 from PIL import Image
 
 from vqff_ns.devices import torch_threads
+from vqff_ns.eqa.config import OutputConfig, SelectionConfig
 from vqff_ns.eqa.keywords import (
     PAPER_KEYWORD_PROMPT,
     ChatEndpointError,
@@ -105,7 +107,7 @@ def test_questions_about_each_object_select_frames_where_it_is_visible(eqa_scene
     n = vqff.num_frames
     report = {}
     for question, name in QUESTIONS.items():
-        result = select_relevant_frames(vqff, question, threshold=THRESHOLD, min_area=MIN_AREA)
+        result = select_relevant_frames(vqff, question, config=SelectionConfig(threshold=THRESHOLD, min_area=MIN_AREA))
         assert result.keywords == name
         visible = eqa_scene.visible[name] >= VISIBLE_PIXELS
         assert not visible.all()  # the scene is built so: each object leaves the view
@@ -130,7 +132,9 @@ def test_questions_about_each_object_select_frames_where_it_is_visible(eqa_scene
 
 
 def test_max_frames_cap_takes_half_from_the_largest_masks(eqa_scene, vqff):
-    result = select_relevant_frames(vqff, "Where is the cat?", max_frames=6, threshold=THRESHOLD, min_area=MIN_AREA)
+    result = select_relevant_frames(
+        vqff, "Where is the cat?", config=SelectionConfig(max_frames=6, threshold=THRESHOLD, min_area=MIN_AREA)
+    )
     s = result.selection
     assert s.num_selected == 6 and len(s.relevant) > 6
     assert s.groups.count("top") == 3 and s.groups.count("bottom") == 3
@@ -141,14 +145,18 @@ def test_max_frames_cap_takes_half_from_the_largest_masks(eqa_scene, vqff):
 
 
 def test_uniform_fallback_when_nothing_is_relevant(vqff):
-    result = select_relevant_frames(vqff, "Is the microwave door closed?", threshold=THRESHOLD, min_area=MIN_AREA)
+    result = select_relevant_frames(
+        vqff, "Is the microwave door closed?", config=SelectionConfig(threshold=THRESHOLD, min_area=MIN_AREA)
+    )
     assert result.keywords == "microwave door"  # embedded as one text
     assert result.selection.fallback and result.selection.relevant == ()
     assert list(result.indices) == list(range(24)) and set(result.selection.groups) == {"uniform"}
-    few = select_relevant_frames(vqff, "Is the microwave door closed?", max_frames=5, threshold=THRESHOLD)
+    few = select_relevant_frames(
+        vqff, "Is the microwave door closed?", config=SelectionConfig(max_frames=5, threshold=THRESHOLD)
+    )
     assert list(few.indices) == [0, 6, 12, 17, 23]
     # A question that is only filler gives no query at all: the baseline, without querying.
-    empty = select_relevant_frames(vqff, "What is this?", max_frames=5)
+    empty = select_relevant_frames(vqff, "What is this?", config=SelectionConfig(max_frames=5))
     assert empty.keywords == "" and empty.query is None and list(empty.indices) == [0, 6, 12, 17, 23]
 
 
@@ -157,14 +165,21 @@ def test_explicit_keywords_and_engine_reuse(eqa_scene, vqff):
 
     engine = QueryEngine(vqff)
     a = select_relevant_frames(
-        vqff, "Anything about it?", keywords="rocket", threshold=THRESHOLD, min_area=MIN_AREA, engine=engine
+        vqff,
+        "Anything about it?",
+        keywords="rocket",
+        engine=engine,
+        config=SelectionConfig(threshold=THRESHOLD, min_area=MIN_AREA),
     )
     b = select_relevant_frames(
-        vqff, "What colour is the rocket?", threshold=THRESHOLD, min_area=MIN_AREA, engine=engine
+        vqff,
+        "What colour is the rocket?",
+        engine=engine,
+        config=SelectionConfig(threshold=THRESHOLD, min_area=MIN_AREA),
     )
     assert a.keywords == "rocket" and a.indices == b.indices  # deterministic
     from_path = select_relevant_frames(
-        eqa_scene.vqff_path, "Where is the rocket?", threshold=THRESHOLD, min_area=MIN_AREA
+        eqa_scene.vqff_path, "Where is the rocket?", config=SelectionConfig(threshold=THRESHOLD, min_area=MIN_AREA)
     )
     assert from_path.indices == a.indices
     other = QueryEngine(type(vqff).load(eqa_scene.vqff_path))
@@ -175,7 +190,7 @@ def test_explicit_keywords_and_engine_reuse(eqa_scene, vqff):
 def test_whole_scene_selection_runs_from_the_vqff_alone(eqa_scene, tmp_path, monkeypatch):
     """Features were deleted by the fixture; here every render/decode/feature path is also made to fail."""
     from vqff_ns.data.precomputed import PrecomputedFeatures
-    from vqff_ns.eqa.openeqa import run_eqa_batch
+    from vqff_ns.eqa.openeqa import EQABatchConfig, run_eqa_batch
     from vqff_ns.query import masks
     from vqff_ns.synthetic import SyntheticScene
     from vqff_ns.vqff import VQFeatureField
@@ -199,15 +214,12 @@ def test_whole_scene_selection_runs_from_the_vqff_alone(eqa_scene, tmp_path, mon
         {"question_id": f"q{k}", "question": q, "episode_history": "synthetic-v0/room"} for k, q in enumerate(QUESTIONS)
     ]
     (tmp_path / "questions.json").write_text(json.dumps(questions))
-    report = run_eqa_batch(
-        tmp_path / "questions.json",
-        tmp_path / "out",
+    config = EQABatchConfig(
         vqff_dir=tmp_path / "vqffs",
-        threshold=THRESHOLD,
-        min_area=MIN_AREA,
-        frames="none",
-        contact_sheets=False,
+        selection=SelectionConfig(threshold=THRESHOLD, min_area=MIN_AREA),
+        output=OutputConfig(frames="none", contact_sheet=False),
     )
+    report = run_eqa_batch(tmp_path / "questions.json", tmp_path / "out", config)
     assert [r["keywords"] for r in report.records] == list(QUESTIONS.values())
     assert all(r["mode"] == "relevant" for r in report.records)
     assert report.mean_frame_reduction > 1.3
@@ -457,7 +469,10 @@ def test_chat_extractor_drives_the_selection(fake_chat, vqff, eqa_scene):
     extractor = ChatKeywordExtractorConfig(base_url=fake_chat.url, timeout_s=5).setup()
     fake_chat.reply("rocket")
     result = select_relevant_frames(
-        vqff, "What colour is it, the tall thing?", extractor=extractor, threshold=THRESHOLD, min_area=MIN_AREA
+        vqff,
+        "What colour is it, the tall thing?",
+        extractor=extractor,
+        config=SelectionConfig(threshold=THRESHOLD, min_area=MIN_AREA),
     )
     assert result.keywords == "rocket"
     assert (eqa_scene.visible["rocket"][list(result.indices)] >= VISIBLE_PIXELS).mean() >= 0.9
@@ -607,27 +622,69 @@ def test_select_frames_cli_errors_are_clean(eqa_scene, tmp_path, capsys):
         == 2
     )
     assert "fraction" in capsys.readouterr().out
+    assert (
+        _cli(
+            SelectFrames, "--vqff", eqa_scene.vqff_path, "--question", "q?", "--output-dir", tmp_path, "--max-frames", 0
+        )
+        == 2
+    )
+    out = capsys.readouterr().out
+    assert "max_frames must be a positive integer, got 0" in out and len(out.strip().splitlines()) == 1, out
 
 
-def test_cli_help_documents_every_flag(capsys):
+def _flags(cls: type, prefix: str = "") -> list[str]:
+    """The flag of every leaf field of the config ``cls``: nested configs named "" add no prefix (tyro.conf.arg)."""
+    import typing
+
+    hints = typing.get_type_hints(cls, include_extras=True)
+    flags = []
+    for f in dataclasses.fields(cls):
+        hint = hints[f.name]
+        names = [m.name for m in getattr(hint, "__metadata__", ()) if getattr(m, "name", None) is not None]
+        inner = typing.get_args(hint)[0] if typing.get_origin(hint) is typing.Annotated else hint
+        name = names[0] if names else f.name.replace("_", "-")
+        if dataclasses.is_dataclass(inner):
+            flags += _flags(inner, prefix + (name + "." if name else ""))
+        else:
+            flags.append("--" + prefix + name)
+    return flags
+
+
+def test_cli_help_lists_every_field_of_the_library_configs(capsys):
     import ast
     import inspect
 
     from vqff_ns.eqa import cli
-    from vqff_ns.eqa.keywords import ChatKeywordExtractorConfig
-    from vqff_ns.eqa.openeqa import OpenAIChatVLMConfig
+    from vqff_ns.eqa.keywords import KeywordExtractorConfig
+    from vqff_ns.eqa.openeqa import EQABatchConfig, OpenAIChatVLMConfig
 
-    for command, flags in [
-        (cli.SelectFrames, ["--question", "--keywords", "--max-frames", "--min-area", "--chat.base-url", "--frames"]),
-        (cli.EQABatch, ["--questions", "--vqff-pattern", "--images-pattern", "--skip-missing", "--vlm.model"]),
-    ]:
+    select = _flags(cli.SelectFrames)
+    batch = _flags(cli.EQABatch)
+    # The flags users typed before the CLI took the library's configs (spelled out, not derived).
+    assert {"--question", "--keywords", "--max-frames", "--min-area", "--threshold", "--chat.base-url"} <= set(select)
+    assert {"--frames", "--contact-sheet", "--keyword-extractor", "--images-dir", "--device"} <= set(select)
+    assert {"--questions", "--vqff-pattern", "--images-pattern", "--skip-missing", "--vlm.model", "--answer"} <= set(
+        batch
+    )
+    assert {"--max-frames", "--frames", "--chat.model", "--vqff-dir", "--frames-dir"} <= set(batch)
+    for command, flags in [(cli.SelectFrames, select), (cli.EQABatch, batch)]:
         with pytest.raises(SystemExit) as exit_info:
             tyro.cli(command, args=["--help"])
         assert exit_info.value.code == 0
         text = capsys.readouterr().out
-        assert all(flag in text for flag in flags)
-    # Every field of every CLI dataclass has a docstring on the line below it (tyro's --help text).
-    for dataclass_type in (cli.SelectFrames, cli.EQABatch, ChatKeywordExtractorConfig, OpenAIChatVLMConfig):
+        missing = [flag for flag in flags if flag + " " not in text and flag + "," not in text]
+        assert not missing, f"{command.__name__} --help does not list {missing}"
+    # Every field of every config the CLI takes has a docstring on the line below it (tyro's --help text).
+    for dataclass_type in (
+        cli.SelectFrames,
+        cli.EQABatch,
+        EQABatchConfig,
+        SelectionConfig,
+        OutputConfig,
+        KeywordExtractorConfig,
+        ChatKeywordExtractorConfig,
+        OpenAIChatVLMConfig,
+    ):
         body = ast.parse(inspect.getsource(dataclass_type)).body[0].body
         for k, node in enumerate(body):
             if isinstance(node, ast.AnnAssign):
@@ -638,7 +695,7 @@ def test_cli_help_documents_every_flag(capsys):
 
 def test_openeqa_batch_runner(eqa_scene, tmp_path, fake_chat):
     from vqff_ns.eqa.cli import EQABatch
-    from vqff_ns.eqa.openeqa import OpenAIChatVLMConfig, load_openeqa_questions, run_eqa_batch
+    from vqff_ns.eqa.openeqa import EQABatchConfig, OpenAIChatVLMConfig, load_openeqa_questions, run_eqa_batch
 
     (tmp_path / "vqffs" / "synthetic-v0").mkdir(parents=True)
     shutil.copy(eqa_scene.vqff_path, tmp_path / "vqffs" / "synthetic-v0" / "000-room.vqff")
@@ -668,10 +725,12 @@ def test_openeqa_batch_runner(eqa_scene, tmp_path, fake_chat):
 
     vlm = RecordingVLM()
     out = tmp_path / "out"
-    kwargs = dict(vqff_dir=tmp_path / "vqffs", threshold=THRESHOLD, min_area=MIN_AREA, max_frames=10)
+    selection = SelectionConfig(threshold=THRESHOLD, min_area=MIN_AREA, max_frames=10)
+    config = EQABatchConfig(vqff_dir=tmp_path / "vqffs", selection=selection, output=OutputConfig(frames="copy"))
     with pytest.raises(FileNotFoundError, match="001-elsewhere.*--skip-missing"):
-        run_eqa_batch(qfile, out, **kwargs)
-    report = run_eqa_batch(qfile, out, skip_missing=True, vlm=vlm, frames="symlink", **kwargs)
+        run_eqa_batch(qfile, out, config)
+    config = dataclasses.replace(config, skip_missing=True, output=OutputConfig(frames="symlink"))
+    report = run_eqa_batch(qfile, out, config, vlm=vlm)
     assert [r["question_id"] for r in report.records] == ["a/1", "a-2", "a-3"]
     assert report.skipped[0]["question_id"] == "b-1" and "001-elsewhere" in report.skipped[0]["reason"]
     index = json.loads((out / "selections.json").read_text())
@@ -769,20 +828,31 @@ def test_openeqa_file_and_pattern_errors(tmp_path):
     assert output_folder_name("../etc") == "_.._etc" and output_folder_name("a b/c") == "a_b_c"
 
 
-def test_batch_defaults_match_the_selection_constants():
+def test_the_cli_defaults_are_the_librarys():
+    """The commands hold the library's configs: parsed without flags they equal the configs built in Python, whose
+    defaults are the paper's (spelled out here); the flags of the commands before they took them still parse."""
     import inspect
 
-    from vqff_ns.eqa import selection
     from vqff_ns.eqa.cli import EQABatch, SelectFrames
-    from vqff_ns.eqa.openeqa import run_eqa_batch
+    from vqff_ns.eqa.keywords import KeywordExtractorConfig
+    from vqff_ns.eqa.openeqa import EQABatchConfig, run_eqa_batch
 
-    params = inspect.signature(run_eqa_batch).parameters
-    assert params["max_frames"].default == selection.PAPER_MAX_FRAMES == SelectFrames.max_frames == EQABatch.max_frames
-    assert params["min_area"].default == selection.PAPER_MIN_AREA == SelectFrames.min_area == EQABatch.min_area
-    # None everywhere: the file's recorded threshold, else the default.
-    assert params["threshold"].default is SelectFrames.threshold is EQABatch.threshold is None
-    sig = inspect.signature(selection.select_relevant_frames).parameters
-    assert sig["threshold"].default is None
+    select = tyro.cli(SelectFrames, args=["--vqff", "a.vqff", "--question", "q?", "--output-dir", "o"])
+    assert select.selection == SelectionConfig() == SelectionConfig(50, 0.10, None, None, "cpu")
+    assert select.output == OutputConfig() == OutputConfig(frames="copy", contact_sheet=True)
+    assert select.extractor == KeywordExtractorConfig() and select.extractor.keyword_extractor == "rules"
+    batch = tyro.cli(EQABatch, args=["--questions", "q.json", "--output-dir", "o"])
+    assert batch.config == EQABatchConfig()
+    assert batch.config.output == OutputConfig(frames="symlink", contact_sheet=True)  # the batch links its frames
+    assert batch.config.selection == SelectionConfig() and batch.config.vqff_pattern == "{vqff_dir}/{episode}.vqff"
+    # The library functions default to the same objects.
+    assert inspect.signature(select_relevant_frames).parameters["config"].default == SelectionConfig()
+    assert inspect.signature(run_eqa_batch).parameters["config"].default is None  # None: EQABatchConfig()
+    # Old spellings: --contact-sheets / --no-contact-sheets of eqa-batch, the flat selection flags.
+    flags = ["--no-contact-sheets", "--max-frames", "7", "--min-area", "0.2", "--frames", "copy", "--device", "cuda"]
+    batch = tyro.cli(EQABatch, args=["--questions", "q.json", "--output-dir", "o", *flags, "--vlm.model", "m"])
+    assert batch.config.output == OutputConfig(frames="copy", contact_sheet=False) and batch.config.vlm.model == "m"
+    assert batch.config.selection == SelectionConfig(max_frames=7, min_area=0.2, device="cuda")
 
 
 def test_eqa_entry_modules_are_cheap_to_import():
@@ -819,7 +889,7 @@ def test_select_relevant_frames_refuses_an_empty_question(vqff):
     with pytest.raises(InputError, match="the question is empty"):
         select_relevant_frames(vqff, "  ")
     # Keywords given: the question is only recorded.
-    assert select_relevant_frames(vqff, "", keywords="cat", max_frames=5).keywords == "cat"
+    assert select_relevant_frames(vqff, "", keywords="cat", config=SelectionConfig(max_frames=5)).keywords == "cat"
 
 
 def test_selection_uses_the_files_recorded_threshold(vqff):
@@ -827,12 +897,17 @@ def test_selection_uses_the_files_recorded_threshold(vqff):
     from vqff_ns.query.relevancy import DEFAULT_THRESHOLD
 
     recorded = vqff.metadata.get("query_threshold")
-    result = select_relevant_frames(vqff, "Where is the cat?", max_frames=5)
+    result = select_relevant_frames(vqff, "Where is the cat?", config=SelectionConfig(max_frames=5))
     assert result.threshold == (recorded if recorded is not None else DEFAULT_THRESHOLD)
     vqff.metadata["query_threshold"] = 0.6
     try:
-        assert select_relevant_frames(vqff, "Where is the cat?", max_frames=5).threshold == 0.6
-        assert select_relevant_frames(vqff, "Where is the cat?", max_frames=5, threshold=0.7).threshold == 0.7
+        assert select_relevant_frames(vqff, "Where is the cat?", config=SelectionConfig(max_frames=5)).threshold == 0.6
+        assert (
+            select_relevant_frames(
+                vqff, "Where is the cat?", config=SelectionConfig(max_frames=5, threshold=0.7)
+            ).threshold
+            == 0.7
+        )
     finally:
         if recorded is None:
             vqff.metadata.pop("query_threshold")

@@ -57,6 +57,7 @@ def precision_recall(predicted, actual) -> tuple[float, float]:
 def test_question_selects_the_frames_the_cat_fills(world_grounding):
     from scipy.stats import spearmanr
 
+    from vqff_ns.eqa.config import SelectionConfig
     from vqff_ns.eqa.selection import PAPER_MIN_AREA, select_relevant_frames
     from vqff_ns.query.masks import QueryEngine
     from vqff_ns.vqff import VQFeatureField
@@ -67,11 +68,15 @@ def test_question_selects_the_frames_the_cat_fills(world_grounding):
     area = gt_area(world_grounding, vqff)
     scores = {}
     for min_area in (PAPER_MIN_AREA, 0.05):
-        found = select_relevant_frames(vqff, QUESTION, threshold=threshold, min_area=min_area, engine=engine)
+        found = select_relevant_frames(
+            vqff, QUESTION, engine=engine, config=SelectionConfig(threshold=threshold, min_area=min_area)
+        )
         truth = np.flatnonzero(area >= min_area)
         scores[min_area] = (found, *precision_recall(found.selection.relevant, truth))
     found, precision, recall = scores[PAPER_MIN_AREA]
-    chosen = select_relevant_frames(vqff, QUESTION, threshold=threshold, max_frames=8, engine=engine)
+    chosen = select_relevant_frames(
+        vqff, QUESTION, engine=engine, config=SelectionConfig(threshold=threshold, max_frames=8)
+    )
     selected_precision = precision_recall(chosen.indices, np.flatnonzero(area >= PAPER_MIN_AREA))[0]
     rho = float(spearmanr(found.area_fraction, area)[0])
     print({k: (len(v[0].selection.relevant), round(v[1], 3), round(v[2], 3)) for k, v in scores.items()}, rho)
@@ -86,11 +91,14 @@ def test_question_selects_the_frames_the_cat_fills(world_grounding):
 
 @pytest.mark.slow
 def test_question_about_an_absent_thing_falls_back(world_grounding):
+    from vqff_ns.eqa.config import SelectionConfig
     from vqff_ns.eqa.selection import select_relevant_frames, uniform_indices
 
     threshold = world_grounding.report["threshold"]
     for question in ("Where did I leave the dog?", "Is there a banana on the table?"):
-        selection = select_relevant_frames(world_grounding.vqff_path, question, threshold=threshold, max_frames=8)
+        selection = select_relevant_frames(
+            world_grounding.vqff_path, question, config=SelectionConfig(threshold=threshold, max_frames=8)
+        )
         assert selection.selection.relevant == (), selection.to_dict()  # no frame has a mask: nothing relevant
         assert selection.selection.fallback and set(selection.selection.groups) == {"uniform"}
         assert list(selection.indices) == uniform_indices(24, 8)  # the documented baseline, 8 strided frames

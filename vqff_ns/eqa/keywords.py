@@ -33,9 +33,9 @@ import re
 import urllib.error
 import urllib.request
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 PAPER_KEYWORD_PROMPT = """\
 You are a CLIP token generator for vision-language retrieval tasks. Given a natural language question about a \
@@ -272,6 +272,23 @@ class ChatKeywordExtractor:
         if not query:
             raise ChatEndpointError(f"{self.url} replied without a query for {question!r}: {_short(repr(content))}")
         return query
+
+
+@dataclass
+class KeywordExtractorConfig:
+    """Which extractor turns a question into its CLIP query: the built-in word rules or a chat endpoint."""
+
+    keyword_extractor: Literal["rules", "chat"] = "rules"
+    """How a question becomes a CLIP query: built-in word rules, or an OpenAI-compatible chat endpoint (--chat.*)."""
+    chat: ChatKeywordExtractorConfig = field(default_factory=ChatKeywordExtractorConfig)
+    """The chat endpoint for --keyword-extractor chat (the paper used GPT-4o with its few-shot prompt)."""
+
+    def setup(self) -> KeywordExtractor:
+        if self.keyword_extractor == "rules":
+            return RuleKeywordExtractor()
+        if self.keyword_extractor == "chat":
+            return self.chat.setup()
+        raise ValueError(f"unknown keyword extractor {self.keyword_extractor!r}; use 'rules' or 'chat'")
 
 
 def clean_keyword_reply(text: str) -> str:

@@ -12,7 +12,7 @@ listing each question's frames in order - ready for any VLM. A :class:`VLMClient
 its frames; answers go to ``<output_dir>/answers.json`` as OpenEQA's evaluation expects
 (``[{"question_id": ..., "answer": ...}]``). :class:`OpenAIChatVLMClient` talks to any OpenAI-compatible endpoint.
 
-Importing this module is cheap (numpy, torch and PIL load inside the functions), so CLIs can nest its configs.
+Importing this module is cheap (numpy, torch and PIL load inside the functions): ``vqff_ns.eqa.cli`` imports it.
 """
 
 from __future__ import annotations
@@ -27,13 +27,15 @@ from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Annotated, Any, Protocol
 
-from vqff_ns.eqa.keywords import QUESTION_PLACEHOLDER, chat_completion
+import tyro
+
+from vqff_ns.eqa.config import OutputConfig, SelectionConfig
+from vqff_ns.eqa.keywords import QUESTION_PLACEHOLDER, KeywordExtractorConfig, chat_completion, chat_completions_url
 
 if TYPE_CHECKING:
     from vqff_ns.eqa.keywords import KeywordExtractor
-    from vqff_ns.eqa.outputs import FrameMode
     from vqff_ns.query.masks import QueryEngine
     from vqff_ns.vqff import VQFeatureField
 
@@ -163,8 +165,6 @@ class OpenAIChatVLMClient:
     """:class:`VLMClient` over an OpenAI-compatible ``/chat/completions`` endpoint; images go as JPEG data URLs."""
 
     def __init__(self, config: OpenAIChatVLMConfig) -> None:
-        from vqff_ns.eqa.keywords import chat_completions_url
-
         if config.image_size < 16:
             raise ValueError(f"image_size must be >= 16 pixels, got {config.image_size}")
         self.config = config
@@ -238,23 +238,38 @@ class EQABatchReport:
         return sum(r["uniform_baseline"] for r in self.records) / max(1, selected)
 
 
+@dataclass
+class EQABatchConfig:
+    """Where a batch finds each episode's VQ-FF and images, and how it selects, writes and answers."""
+
+    vqff_dir: Path | None = None
+    """Value of {vqff_dir} in --vqff-pattern."""
+    vqff_pattern: str = DEFAULT_VQFF_PATTERN
+    """Path of an episode's .vqff; placeholders {vqff_dir}, {frames_dir}, {episode} (episode_history), {episode_name}."""
+    frames_dir: Path | None = None
+    """Value of {frames_dir} in the patterns (e.g. OpenEQA's data/frames)."""
+    images_pattern: str | None = None
+    """Path of an episode's images, e.g. "{frames_dir}/{episode}"; default: the folder recorded in each .vqff."""
+    keywords: Annotated[KeywordExtractorConfig, tyro.conf.arg(name="")] = field(default_factory=KeywordExtractorConfig)
+    """How questions become CLIP queries."""
+    selection: Annotated[SelectionConfig, tyro.conf.arg(name="")] = SelectionConfig()
+    """How each question's frames are selected."""
+    output: Annotated[OutputConfig, tyro.conf.arg(name="")] = OutputConfig(frames="symlink")
+    """What each question's folder gets: here the images are symlinked (one copy per episode on disk)."""
+    skip_missing: bool = False
+    """Skip questions whose episode has no .vqff (listed in selections.json) instead of stopping."""
+    answer: bool = False
+    """Also ask a VLM (--vlm.*) each question with its frames; answers go to answers.json (OpenEQA format)."""
+    vlm: OpenAIChatVLMConfig = field(default_factory=OpenAIChatVLMConfig)
+    """The OpenAI-compatible vision endpoint for --answer."""
+
+
 def run_eqa_batch(
     questions: Path | Sequence[EQAQuestion],
     output_dir: Path,
+    config: EQABatchConfig | None = None,
     *,
-    vqff_pattern: str = DEFAULT_VQFF_PATTERN,
-    vqff_dir: Path | None = None,
-    images_pattern: str | None = None,
-    frames_dir: Path | None = None,
     extractor: KeywordExtractor | None = None,
-    max_frames: int = 50,  # selection.PAPER_MAX_FRAMES (literal: keeps this module's import cheap)
-    min_area: float = 0.10,  # selection.PAPER_MIN_AREA
-    threshold: float | None = None,  # None: each file's recorded threshold, else 0.5
-    feature_set: str | None = None,
-    device: str = "cpu",
-    frames: FrameMode = "copy",
-    contact_sheets: bool = True,
-    skip_missing: bool = False,
     vlm: VLMClient | None = None,
     progress: bool = False,
 ) -> EQABatchReport:
@@ -263,30 +278,34 @@ def run_eqa_batch(
     Args:
         questions: an OpenEQA-format JSON file, or entries already loaded.
         output_dir: where the per-question folders, ``selections.json`` and ``answers.json`` go.
-        vqff_pattern: path pattern of an episode's .vqff (see :data:`DEFAULT_VQFF_PATTERN`).
-        vqff_dir, frames_dir: values of the {vqff_dir} and {frames_dir} placeholders.
-        images_pattern: path pattern of an episode's images folder (e.g. ``{frames_dir}/{episode}``); None: the
-            folder recorded in each VQ-FF.
-        extractor: question -> CLIP query; None: the rule-based extractor.
-        max_frames, min_area, threshold, feature_set, device: as in
-            :func:`~vqff_ns.eqa.selection.select_relevant_frames`.
-        frames, contact_sheets: as in :func:`~vqff_ns.eqa.outputs.write_selection`.
-        skip_missing: skip (and report) questions whose episode has no VQ-FF instead of stopping.
-        vlm: answers each question from its selected frames (needs frames other than 'none').
+        config: patterns, selection, outputs and VLM settings (:class:`EQABatchConfig`; None: its defaults).
+        extractor: question -> CLIP query; None: ``config.keywords``'s (the rule-based extractor by default).
+        vlm: answers each question from its selected frames (needs frames other than 'none'); None: the endpoint
+            of ``config.vlm`` with ``config.answer``, else no answers.
         progress: show a Rich progress bar.
     """
-    from vqff_ns.eqa.keywords import RuleKeywordExtractor
     from vqff_ns.eqa.outputs import write_selection
     from vqff_ns.eqa.selection import select_relevant_frames
     from vqff_ns.io import write_atomic
 
+    config = EQABatchConfig() if config is None else config
+    vqff_pattern, vqff_dir, frames_dir, images_pattern = (
+        config.vqff_pattern,
+        config.vqff_dir,
+        config.frames_dir,
+        config.images_pattern,
+    )
+    settings = config.selection
+    frames = config.output.frames
+    if vlm is None and config.answer:
+        vlm = config.vlm.setup()
     source = str(questions) if isinstance(questions, (str, os.PathLike)) else None
     items = load_openeqa_questions(Path(questions)) if source is not None else list(questions)
     if vlm is not None and frames == "none":
         raise ValueError("a VLM needs the frames on disk: use frames='copy' or 'symlink' with a VLM")
     if len({output_folder_name(q.question_id) for q in items}) != len(items):
         raise ValueError("question ids are not unique (as folder names)")
-    extractor = extractor or RuleKeywordExtractor()
+    extractor = extractor or config.keywords.setup()
     output_dir = Path(output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
     episodes: OrderedDict[Path, tuple[VQFeatureField, QueryEngine]] = OrderedDict()
@@ -299,29 +318,19 @@ def run_eqa_batch(
         vqff_path = resolve_episode_path(vqff_pattern, q.episode_history, vqff_dir, frames_dir)
         if not vqff_path.is_file():
             reason = f"no VQ-FF for episode {q.episode_history!r} at {vqff_path} (pattern {vqff_pattern!r})"
-            if not skip_missing:
+            if not config.skip_missing:
                 raise FileNotFoundError(reason + "; quantize the episode, fix --vqff-pattern, or pass --skip-missing")
             skipped.append({"question_id": q.question_id, "reason": reason})
             continue
-        vqff, engine = _episode(episodes, vqff_path, feature_set, device)
+        vqff, engine = _episode(episodes, vqff_path, settings.feature_set, settings.device)
         images_dir = (
             None
             if images_pattern is None
             else resolve_episode_path(images_pattern, q.episode_history, vqff_dir, frames_dir)
         )
-        result = select_relevant_frames(
-            vqff,
-            q.question,
-            extractor=extractor,
-            max_frames=max_frames,
-            min_area=min_area,
-            threshold=threshold,
-            engine=engine,
-        )
+        result = select_relevant_frames(vqff, q.question, config=settings, extractor=extractor, engine=engine)
         folder = output_dir / output_folder_name(q.question_id)
-        written = write_selection(
-            result, vqff, folder, images_dir=images_dir, frames=frames, contact_sheet=contact_sheets
-        )
+        written = write_selection(result, vqff, folder, images_dir=images_dir, config=config.output)
         record = {
             "question_id": q.question_id,
             "question": q.question,
@@ -347,9 +356,9 @@ def run_eqa_batch(
         "settings": {
             "vqff_pattern": vqff_pattern,
             "images_pattern": images_pattern,
-            "max_frames": max_frames,
-            "min_area": min_area,
-            "threshold": threshold,
+            "max_frames": settings.max_frames,
+            "min_area": settings.min_area,
+            "threshold": settings.threshold,
             "extractor": type(extractor).__name__,
         },
         "num_questions": len(items),

@@ -19,19 +19,19 @@ import secrets
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING
 
 import numpy as np
 from jaxtyping import Bool, UInt8
 from numpy import ndarray
 
+from vqff_ns.eqa.config import OutputConfig
 from vqff_ns.io import png_bytes, write_atomic
 
 if TYPE_CHECKING:
     from vqff_ns.eqa.selection import FrameSelection
     from vqff_ns.vqff import VQFeatureField
 
-FrameMode = Literal["copy", "symlink", "none"]
 SELECTION_FILE = "selection.json"
 CONTACT_SHEET_FILE = "contact_sheet.png"
 FRAMES_DIR = "frames"
@@ -81,8 +81,8 @@ def write_selection(
     vqff: VQFeatureField,
     output_dir: Path,
     images_dir: Path | None = None,
-    frames: FrameMode = "copy",
-    contact_sheet: bool = True,
+    config: OutputConfig = OutputConfig(),
+    *,
     thumbnail_width: int = 192,
     columns: int = 6,
 ) -> SelectionOutputs:
@@ -93,11 +93,13 @@ def write_selection(
         vqff: the VQ-FF it selected from (frame names, images folder, label maps for the masks).
         output_dir: folder to write into (created).
         images_dir: folder of the frames' images; None: the one recorded in the VQ-FF.
-        frames: 'copy' the images, 'symlink' them (absolute links), or 'none' (JSON and contact sheet only).
-        contact_sheet: also write ``contact_sheet.png`` (thumbnails from the images when found, else masks only).
+        config: ``frames``: 'copy' the images, 'symlink' them (absolute links), or 'none' (JSON and contact sheet
+            only); ``contact_sheet``: also write ``contact_sheet.png`` (thumbnails from the images when found, else
+            masks only).
         thumbnail_width: width of each contact-sheet tile in pixels.
         columns: tiles per contact-sheet row.
     """
+    frames, contact_sheet = config.frames, config.contact_sheet
     if frames not in ("copy", "symlink", "none"):
         raise ValueError(f"frames must be 'copy', 'symlink' or 'none', got {frames!r}")
     if result.frame_names != list(vqff.frame_names):

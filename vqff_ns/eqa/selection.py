@@ -28,15 +28,16 @@ import numpy as np
 from jaxtyping import Float, Int
 from numpy import ndarray
 
+from vqff_ns.eqa.config import PAPER_MAX_FRAMES, PAPER_MIN_AREA, SelectionConfig
+from vqff_ns.eqa.keywords import RuleKeywordExtractor
+from vqff_ns.errors import InputError
+from vqff_ns.query.masks import QueryEngine
+from vqff_ns.query.relevancy import resolve_threshold
+from vqff_ns.vqff import VQFeatureField
+
 if TYPE_CHECKING:
     from vqff_ns.eqa.keywords import KeywordExtractor
-    from vqff_ns.query.masks import QueryEngine, QueryResult
-    from vqff_ns.vqff import VQFeatureField
-
-PAPER_MAX_FRAMES = 50
-"""Frames the OpenEQA GPT-4V baseline gets, and the most the selection gives."""
-PAPER_MIN_AREA = 0.10
-"""Fraction of a frame the relevancy mask must cover for the frame to count as relevant (paper: 10%)."""
+    from vqff_ns.query.masks import QueryResult
 
 
 def uniform_indices(num_frames: int, count: int) -> list[int]:
@@ -234,12 +235,8 @@ def select_relevant_frames(
     question: str,
     keywords: str | None = None,
     *,
+    config: SelectionConfig = SelectionConfig(),
     extractor: KeywordExtractor | None = None,
-    max_frames: int = PAPER_MAX_FRAMES,
-    min_area: float = PAPER_MIN_AREA,
-    threshold: float | None = None,
-    feature_set: str | None = None,
-    device: str = "cpu",
     engine: QueryEngine | None = None,
 ) -> FrameSelection:
     """Question -> CLIP query -> mask areas of every frame from the VQ-FF -> :func:`select_frames`. No rendering.
@@ -248,32 +245,23 @@ def select_relevant_frames(
         vqff: the episode's VQ-FF, or the path of its .vqff file.
         question: the question (kept in the record; used for keywords when ``keywords`` is None).
         keywords: the CLIP query to use as is (one text, e.g. "microwave door"); None: ``extractor`` makes it.
+        config: max frames, least mask area, threshold, feature set and device (:class:`SelectionConfig`).
         extractor: question -> query; None: :class:`~vqff_ns.eqa.keywords.RuleKeywordExtractor`.
-        max_frames, min_area: see :func:`select_frames`.
-        threshold: relevancy above which a superpixel is in the mask; None: the one recorded in the file (0.85 for
-            random-weight CLIP), else 0.5 (pretrained CLIP).
-        feature_set: feature set to query (default: the file's first); it must record its text encoder.
-        device: where the codebook is scored.
         engine: a :class:`QueryEngine` already built on ``vqff`` (reuse it for many questions on one episode).
 
     The query text is embedded with the feature set's own encoder and scored against LERF's canonical negatives.
     """
-    from vqff_ns.errors import InputError
-    from vqff_ns.query.relevancy import resolve_threshold
-    from vqff_ns.vqff import VQFeatureField
-
     if not isinstance(question, str):
         raise ValueError(f"the question must be a string, got {type(question).__name__}")
     if not question.strip() and keywords is None:
         raise InputError("the question is empty: ask about something in the scene, or give the CLIP query as keywords")
     if not isinstance(vqff, VQFeatureField):
         vqff = VQFeatureField.load(vqff)
-    threshold, _ = resolve_threshold(threshold, vqff.metadata)
+    max_frames, min_area = config.max_frames, config.min_area
+    threshold, _ = resolve_threshold(config.threshold, vqff.metadata)
     t0 = time.perf_counter()
     if keywords is None:
         if extractor is None:
-            from vqff_ns.eqa.keywords import RuleKeywordExtractor
-
             extractor = RuleKeywordExtractor()
         keywords = extractor.extract(question)
     keywords = " ".join(str(keywords).split())
@@ -298,9 +286,7 @@ def select_relevant_frames(
         )
 
     if engine is None:
-        from vqff_ns.query.masks import QueryEngine
-
-        engine = QueryEngine(vqff, feature_set=feature_set, device=device)
+        engine = QueryEngine(vqff, feature_set=config.feature_set, device=config.device)
     elif engine.vqff is not vqff:
         raise ValueError("the QueryEngine given was built on a different VQ-FF than the one to select from")
     positive = engine.embed([keywords])[0]  # the whole phrase is one CLIP text
