@@ -257,3 +257,22 @@ def test_export_takes_the_export_config_itself(monkeypatch):
     # A bad value is refused by ExportConfig itself, through the one error boundary.
     with pytest.raises(InputError, match="--superpixel-workers must be >= 1"):
         parse_args(["export", *REQUIRED["export"], "--superpixel-workers", "0"]).checked_config()
+
+
+@pytest.mark.parametrize("command", ["quantize", "export"])
+def test_help_shows_the_presets_values(command, capsys):
+    """``--preset paper --help`` shows the paper's values as the flags' defaults (tyro's default instances on the
+    preset), the lossless preset's without it."""
+    from vqff_ns.scripts.vqff import parse_args
+
+    def help_text(*flags: str) -> str:
+        with pytest.raises(SystemExit) as e:
+            parse_args([command, *flags, "--help"])
+        assert e.value.code == 0
+        return " ".join(capsys.readouterr().out.replace("│", " ").split())
+
+    paper, lossless = help_text("--preset", "paper"), help_text()
+    for text, preset, alpha, init in [(paper, "paper", 0.05, "kmeans++"), (lossless, "lossless", 0.025, "'kmeans||'")]:
+        assert f"(default: {preset})" in text
+        assert "--alpha FLOAT " in text and f"(default: {alpha})" in text.split("--alpha FLOAT", 1)[1][:400]
+        assert f"(default: {init})" in text.split("--kmeans-init", 1)[1][:400]

@@ -1,68 +1,40 @@
 """``--preset`` of ``ns-vqff quantize`` and ``export``: the quantizer flags default to the named preset's values,
 each flag overriding one of them, and values the config refuses are reported by ``main()`` (one line, exit 2).
 
-tyro builds defaults before it reads the flags, so :func:`parse_with_preset` reads ``--preset`` from the arguments
-first (:func:`preset_in`) and holds it while tyro builds them (:func:`default_quantizer`); :func:`checks_deferred`
-gives tyro a subclass whose checks wait for :func:`checked`.
+tyro takes defaults from default instances (``tyro.conf.subcommand(default=...)``) but has no flag that picks the
+defaults of the others, so :func:`preset_in` reads ``--preset`` from the arguments first and ``parse_args`` hands
+tyro the subcommands' default instances on that preset (:func:`on_preset`). tyro reports a check that fails while it
+builds a config as a multi-line box, so :func:`checks_deferred` gives it a subclass whose checks wait for
+:func:`checked`.
 """
 
 from __future__ import annotations
 
-import contextvars
 import dataclasses
-from collections.abc import Callable, Sequence
-from dataclasses import field
+from collections.abc import Sequence
 from typing import Annotated, Any, Literal, get_type_hints
 
+import torch
 import tyro
 
 from vqff_ns.errors import InputError
 from vqff_ns.quantize.config import QUANTIZER_PRESETS, QuantizerConfig
 
-
-def default_device() -> str:
-    """The device of a command that names none: CUDA when available, else the CPU (the one place ns-vqff picks)."""
-    import torch
-
-    return "cuda" if torch.cuda.is_available() else "cpu"
-
-
 PresetName = Literal["paper", "lossless"]
-"""Names of :data:`vqff_ns.quantize.stages.QUANTIZER_PRESETS`, as ``--preset`` takes them."""
+"""Names of :data:`vqff_ns.quantize.config.QUANTIZER_PRESETS`, as ``--preset`` takes them."""
 
 DEFAULT_PRESET: PresetName = "lossless"
 """The preset of a command line that names none: the library's ``QuantizerConfig()``."""
 
-_PRESET = contextvars.ContextVar("vqff_quantizer_preset", default=DEFAULT_PRESET)
-"""The ``--preset`` of the command line being parsed (:func:`parse_with_preset` sets it while tyro builds the defaults)."""
+
+def default_device() -> str:
+    """The device of a command that names none: CUDA when available, else the CPU (the one place ns-vqff picks)."""
+    return "cuda" if torch.cuda.is_available() else "cpu"
 
 
-def current_preset() -> str:
-    """The ``--preset`` of the command line being parsed (:data:`DEFAULT_PRESET` outside :func:`parse_with_preset`)."""
-    return _PRESET.get()
-
-
-def parse_with_preset(parse: Callable[[list[str]], Any], args: Sequence[str]) -> Any:
-    """``parse(args)`` (tyro) while the quantizer defaults are those of the ``--preset`` in ``args``; the parsed
-    command's quantizer remembers which preset it was built on (for :func:`resolve_preset`)."""
-    args = list(args)
-    preset = preset_in(args)
-    token = _PRESET.set(preset)
-    try:
-        command = parse(args)
-    finally:
-        _PRESET.reset(token)
-    # Which preset the flags were parsed onto, for resolve_preset (a command parsed by tyro.cli alone has none).
-    for holder in (command, getattr(command, "config", None)):  # export: the quantizer of its ExportConfig
-        if isinstance(getattr(holder, "quantizer", None), QuantizerConfig):
-            holder.quantizer._built_from_preset = preset
-    return command
-
-
-def default_quantizer() -> QuantizerConfig:
-    """The settings of the command line's ``--preset`` (the lossless one when it names none), on
-    :func:`default_device`."""
-    return dataclasses.replace(QUANTIZER_PRESETS[_PRESET.get()], device=default_device())
+def preset_quantizer(preset: str = DEFAULT_PRESET) -> QuantizerConfig:
+    """The settings of ``preset`` on :func:`default_device` (the quantizer of a command built in Python: lossless)."""
+    return dataclasses.replace(QUANTIZER_PRESETS[preset], device=default_device())
 
 
 def preset_in(args: Sequence[str]) -> str:
@@ -77,9 +49,30 @@ def preset_in(args: Sequence[str]) -> str:
     return name if name in QUANTIZER_PRESETS else DEFAULT_PRESET
 
 
+def on_preset(cls: type, preset: str, **values: Any) -> Any:
+    """A default instance for tyro of the config dataclass ``cls`` (``QuantizerConfig``, or one with a ``quantizer``
+    field) on ``--preset preset``: its :func:`checks_deferred` class, the quantizer on the preset's values, the other
+    fields from ``values`` (``tyro.MISSING`` for those the flags must give) or ``cls``'s defaults."""
+    if cls is QuantizerConfig:
+        quantizer = preset_quantizer(preset)
+        values = {f.name: getattr(quantizer, f.name) for f in dataclasses.fields(quantizer)}
+    else:
+        values["quantizer"] = on_preset(QuantizerConfig, preset)
+    return checks_deferred(cls)(**values)
+
+
+def mark_parsed(command: Any, preset: str) -> Any:
+    """Records on the parsed command's quantizer which preset its flags were parsed onto (for :func:`resolve_preset`;
+    a command parsed by ``tyro.cli`` alone has none)."""
+    for holder in (command, getattr(command, "config", None)):  # export: the quantizer of its ExportConfig
+        if isinstance(getattr(holder, "quantizer", None), QuantizerConfig):
+            holder.quantizer._built_from_preset = preset
+    return command
+
+
 def resolve_preset(preset: str, quantizer: QuantizerConfig) -> QuantizerConfig:
     """``quantizer`` as a command built in Python gets it: a preset other than the default replaces a quantizer left
-    at the defaults; a parsed command's quantizer already holds the preset (:func:`parse_with_preset`)."""
+    at the defaults; a parsed command's quantizer already holds the preset (:func:`mark_parsed`)."""
     if type(quantizer) is not QuantizerConfig:  # parsed from flags: built on the preset's values
         if preset != getattr(quantizer, "_built_from_preset", DEFAULT_PRESET):
             raise InputError(
@@ -105,21 +98,16 @@ _DEFERRED: dict[type, type] = {}
 
 def checks_deferred(cls: type) -> type:
     """A subclass of the config dataclass ``cls`` (and of its nested config fields) whose checks wait for
-    :func:`checked`: tyro builds it from the flags, so that a value the config refuses is reported by ``main()``
-    through the one error boundary (one line, exit 2) rather than from inside the parser. Same fields, flags and
-    help as ``cls``: nothing is re-typed. A nested ``QuantizerConfig`` defaults to the ``--preset``'s
-    (:func:`default_quantizer`)."""
+    :func:`checked`. Same fields, flags and help as ``cls``: nothing is re-typed."""
+    if cls in _DEFERRED.values():
+        return cls
     if cls not in _DEFERRED:
         hints = get_type_hints(cls, include_extras=True)
         nested = [
             (
                 f.name,
                 Annotated[hints[f.name], tyro.conf.arg(constructor=checks_deferred(hints[f.name]))],
-                field(default_factory=default_quantizer)
-                if hints[f.name] is QuantizerConfig
-                else field(default_factory=f.default_factory)  # nested configs are built by a default_factory
-                if f.default_factory is not dataclasses.MISSING
-                else field(),
+                field_like(f),
             )
             for f in dataclasses.fields(cls)
             if isinstance(hints[f.name], type) and dataclasses.is_dataclass(hints[f.name])
@@ -127,6 +115,15 @@ def checks_deferred(cls: type) -> type:
         namespace = {"__post_init__": lambda self: None, "__doc__": cls.__doc__, "__module__": cls.__module__}
         _DEFERRED[cls] = dataclasses.make_dataclass(cls.__name__, nested, bases=(cls,), namespace=namespace)
     return _DEFERRED[cls]
+
+
+def field_like(f: dataclasses.Field) -> dataclasses.Field:
+    """A field with ``f``'s default (nested configs are built by a default_factory)."""
+    if f.default_factory is not dataclasses.MISSING:
+        return dataclasses.field(default_factory=f.default_factory)
+    if f.default is not dataclasses.MISSING:
+        return dataclasses.field(default=f.default)
+    return dataclasses.field()
 
 
 def checked(config: Any) -> Any:

@@ -23,16 +23,19 @@ from vqff_ns.errors import InputError
 from vqff_ns.eval.cli import Eval
 from vqff_ns.export.exporter import ExportConfig
 from vqff_ns.lifting.cli import Composite
+from vqff_ns.quantize.config import QuantizerConfig
 from vqff_ns.scripts.points import Points
 from vqff_ns.scripts.presets import (
+    DEFAULT_PRESET,
     PresetFlag,
     QuantizerFlags,
     checked,
     checks_deferred,
-    current_preset,
     default_device,
-    default_quantizer,
-    parse_with_preset,
+    mark_parsed,
+    on_preset,
+    preset_in,
+    preset_quantizer,
     resolve_preset,
 )
 from vqff_ns.synthetic.world_clip.train import WorldCLIPTrainConfig
@@ -62,13 +65,6 @@ class EncoderArgs:
         return encoder.spec()
 
 
-def parse_args(args: Sequence[str] | None = None):
-    """The subcommand of ``ns-vqff`` parsed from ``args`` (default ``sys.argv[1:]``). ``--preset`` is read first, so
-    that the quantizer flags default to the preset's values and every other flag overrides one of them (also in
-    ``--help``)."""
-    return parse_with_preset(lambda argv: tyro.cli(Commands, args=argv), sys.argv[1:] if args is None else args)
-
-
 @dataclass
 class Quantize:
     """Quantize your own per-image feature maps (features-dir/<image stem>.npy, [M, H, W, D] or [H, W, D])."""
@@ -94,8 +90,8 @@ class Quantize:
     the distance along each pixel's ray."""
     depth_scale: float = 1.0
     """Multiplies --depth-dir's values into the units of --cameras' poses (e.g. 0.001 for millimetres)."""
-    preset: PresetFlag = field(default_factory=current_preset)
-    quantizer: QuantizerFlags = field(default_factory=default_quantizer)
+    preset: PresetFlag = DEFAULT_PRESET
+    quantizer: QuantizerFlags = field(default_factory=preset_quantizer)
     encoder: Annotated[EncoderArgs, tyro.conf.OmitArgPrefixes] = field(default_factory=EncoderArgs)
     resume: bool = False
     """Continue an interrupted run from its last finished batch (with any number of torchrun ranks)."""
@@ -277,7 +273,7 @@ class Export:
     ]
     """What to render and how to quantize it: the library's ExportConfig, one flag per field (its quantizer's
     defaults: the --preset's; --device: CUDA when available, else the CPU)."""
-    preset: PresetFlag = field(default_factory=current_preset)
+    preset: PresetFlag = DEFAULT_PRESET
     overwrite: bool = False
     """Replace an existing --output (without it an existing file is refused)."""
     backend: Literal["nccl", "gloo"] | None = None
@@ -532,20 +528,40 @@ def print_info(vqff, path: Path) -> None:
         )
 
 
-Commands = Union[
-    Annotated[Quantize, tyro.conf.subcommand("quantize")],
-    Annotated[Query, tyro.conf.subcommand("query")],
-    Annotated[Export, tyro.conf.subcommand("export")],
-    Annotated[Info, tyro.conf.subcommand("info")],
-    Annotated[Points, tyro.conf.subcommand("points")],
-    Annotated[SelectFrames, tyro.conf.subcommand("select-frames")],
-    Annotated[EQABatch, tyro.conf.subcommand("eqa-batch")],
-    Annotated[Synth, tyro.conf.subcommand("synth")],
-    Annotated[Composite, tyro.conf.subcommand("composite")],
-    Annotated[Eval, tyro.conf.subcommand("eval")],
-    Annotated[Demo, tyro.conf.subcommand("demo")],
-    Annotated[WorldCLIPTrainConfig, tyro.conf.subcommand("train-world-clip")],
-]
+def commands(preset: str = DEFAULT_PRESET):
+    """The subcommands of ``ns-vqff``, those that quantize with their defaults on ``preset`` (tyro's default
+    instances: the flags then override single values of it, and ``--help`` shows the preset's)."""
+    missing = tyro.MISSING
+    quantize = Quantize(missing, missing, missing, preset=preset, quantizer=on_preset(QuantizerConfig, preset))
+    export = Export(on_preset(ExportConfig, preset, load_config=missing, output=missing), preset=preset)
+    return Union[
+        Annotated[Quantize, tyro.conf.subcommand("quantize", default=quantize)],
+        Annotated[Query, tyro.conf.subcommand("query")],
+        Annotated[Export, tyro.conf.subcommand("export", default=export)],
+        Annotated[Info, tyro.conf.subcommand("info")],
+        Annotated[Points, tyro.conf.subcommand("points")],
+        Annotated[SelectFrames, tyro.conf.subcommand("select-frames")],
+        Annotated[EQABatch, tyro.conf.subcommand("eqa-batch")],
+        Annotated[Synth, tyro.conf.subcommand("synth")],
+        Annotated[Composite, tyro.conf.subcommand("composite")],
+        Annotated[Eval, tyro.conf.subcommand("eval")],
+        Annotated[Demo, tyro.conf.subcommand("demo")],
+        Annotated[WorldCLIPTrainConfig, tyro.conf.subcommand("train-world-clip")],
+    ]
+
+
+Commands = commands()
+"""The subcommands on the default preset (``tyro.cli(Commands)`` cannot apply another ``--preset``: use
+:func:`parse_args`)."""
+
+
+def parse_args(args: Sequence[str] | None = None):
+    """The subcommand of ``ns-vqff`` parsed from ``args`` (default ``sys.argv[1:]``). ``--preset`` is read first, so
+    that the quantizer flags default to the preset's values and every other flag overrides one of them (also in
+    ``--help``)."""
+    args = list(sys.argv[1:] if args is None else args)
+    preset = preset_in(args)
+    return mark_parsed(tyro.cli(commands(preset), args=args), preset)
 
 
 def run(command) -> int:
