@@ -224,6 +224,7 @@ def test_export_takes_the_export_config_itself(monkeypatch):
     """``ns-vqff export`` parses into the library's ExportConfig (no re-typed copy): the flags of the old copy give
     the config they gave, every ExportConfig field has a flag, and that config is what export() runs."""
     from vqff_ns.export import exporter
+    from vqff_ns.scripts import vqff as vqff_script
     from vqff_ns.scripts.vqff import parse_args
 
     given = {}
@@ -232,7 +233,7 @@ def test_export_takes_the_export_config_itself(monkeypatch):
         given["config"] = config
         raise SystemExit(0)
 
-    monkeypatch.setattr(exporter, "export", capture)
+    monkeypatch.setattr(vqff_script, "export", capture)  # the name Export._run calls
     flags = "--no-overlap-superpixels --superpixel-workers 3 --superpixel-image dataset --split eval --downscale 2"
     flags += " --scales 0.5 1.0 --feature-sets clip --output-name feat --resume --alpha 0.2"
     flags += " --eval-num-rays-per-chunk 4096"  # a field the copy left out

@@ -33,6 +33,7 @@ def test_run_peers_warns_for_a_run_that_held_a_labelled_frame_out(tmp_path, monk
     0 and 2 only (as nerfstudio-data's 90% would leave out some): labelled frames 1 and 3 are reported."""
     from test_eval_scenes import _scene
 
+    from vqff_ns.eval import cli
     from vqff_ns.eval.cli import run_peers
     from vqff_ns.eval.config import EvalConfig, LERFOVSConfig
     from vqff_ns.vqff import VQFeatureField
@@ -47,7 +48,7 @@ def test_run_peers_warns_for_a_run_that_held_a_labelled_frame_out(tmp_path, monk
             ["frame_00000", "frame_00002"]
         )
 
-    monkeypatch.setattr(sources, "rendered_source", fake_rendered)
+    monkeypatch.setattr(cli, "rendered_source", fake_rendered)  # where run_peers looks it up
     sub = LERFOVSConfig(label_dir=tmp_path / "label", kernel=3, majority_radius=1)
     sub.embeddings, sub.negatives = tmp_path / "phrases.npz", tmp_path / "neg.npy"
     config = EvalConfig(

@@ -33,6 +33,7 @@ import torch
 
 from vqff_ns.devices import torch_threads
 from vqff_ns.errors import DeviceError, RunLoadError
+from vqff_ns.models.checkpoints import register_checkpoint_safe_globals
 
 TestMode = Literal["test", "val", "inference"]
 """As ``eval_setup``: 'val' loads train/val datasets, 'test' train/test, 'inference' no images (enough to render)."""
@@ -218,7 +219,6 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
     Raises:
         RunLoadError: a file that torch cannot read, or one that is not a nerfstudio checkpoint.
     """
-    from vqff_ns.models.checkpoints import register_checkpoint_safe_globals
 
     # Registered for the process, as the plugin's import does (a safe_globals context here would, on exit, drop a
     # registration the plugin made inside it: nerfstudio can discover the plugin while a run loads).

@@ -53,6 +53,7 @@ import numpy as np
 from jaxtyping import Float, Int
 from numpy import ndarray
 
+from vqff_ns.identity import SCENE_KEY
 from vqff_ns.io import write_atomic
 from vqff_ns.vqff_streams import (
     _METADATA_KEY,
@@ -501,7 +502,6 @@ def _check_metadata_against_tensors(meta: dict[str, Any], vqff: VQFeatureField, 
             f"{path}: metadata 'query_threshold' {threshold!r} is not a relevancy threshold in [0, 1); pass "
             "--threshold explicitly or quantize/export the file again"
         )
-    from vqff_ns.identity import SCENE_KEY
 
     scene = vqff.metadata.get(SCENE_KEY)
     if scene is not None:

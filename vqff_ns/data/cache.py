@@ -21,6 +21,8 @@ from typing import Any
 import numpy as np
 from torch import Tensor
 
+from vqff_ns.io import write_atomic
+
 CACHE_DIR_ENV = "VQFF_NS_CACHE_DIR"
 """Environment variable that overrides the default cache directory."""
 
@@ -110,8 +112,6 @@ class FeatureCache:
     def save(self, key: str, tensors: Mapping[str, Tensor], metadata: Mapping[str, Any] | None = None) -> Path:
         """Stores ``tensors`` (moved to CPU, made contiguous) and JSON ``metadata`` under ``key``, atomically."""
         from safetensors.torch import save
-
-        from vqff_ns.io import write_atomic
 
         meta = {**(metadata or {}), "key": key}
         data = save(

@@ -37,7 +37,7 @@ from numpy import ndarray
 from torch import Tensor
 
 from vqff_ns.data.cache import FeatureCache, cache_key
-from vqff_ns.encoders.base import FeatureEncoder
+from vqff_ns.encoders.base import FeatureEncoder, file_sha256
 from vqff_ns.encoders.openclip import OpenCLIPEncoderConfig
 from vqff_ns.quantize.superpixels import SuperpixelBackend, SuperpixelConfig, compute_superpixels, relabel_contiguous
 
@@ -248,8 +248,6 @@ class SAMMaskGenerator(MaskGenerator):
         self._checksum: str | None = None
 
     def spec(self) -> dict[str, Any]:
-        from vqff_ns.encoders.base import file_sha256
-
         if self._checksum is None:
             self._checksum = file_sha256(self.checkpoint)
         c = self.config

@@ -25,6 +25,7 @@ from vqff_ns.encoders.base import (
     file_sha256,
     looks_like_path,
 )
+from vqff_ns.encoders.world_clip import WORLD_CLIP_MODEL_NAME, WORLD_CLIP_TAG, resolve_bundled_weights
 from vqff_ns.errors import InputError, OfflineError
 
 BUNDLED_MODEL_CONFIG_DIR = Path(__file__).parent / "model_configs"
@@ -273,7 +274,6 @@ class OpenCLIPEncoder(FeatureEncoder):
     def spec(self) -> dict[str, Any]:
         """``{"type": "open_clip", "model_name", "pretrained" (tag, absolute path or None), "model_config" (absolute
         path or None), "init_seed", "precision", "dim"}``."""
-        from vqff_ns.encoders.world_clip import WORLD_CLIP_TAG
 
         if self.config.pretrained == WORLD_CLIP_TAG:
             pretrained: str | None = WORLD_CLIP_TAG  # the shipped weights, wherever vqff_ns is installed
@@ -295,7 +295,6 @@ class OpenCLIPEncoder(FeatureEncoder):
 def world_clip_config(**overrides: Any) -> OpenCLIPEncoderConfig:
     """``OpenCLIPEncoderConfig`` of the shipped world CLIP (:mod:`vqff_ns.encoders.world_clip`): the tiny CLIP of the
     synthetic world, through the same local-checkpoint door as any open_clip model (``overrides`` replace fields)."""
-    from vqff_ns.encoders.world_clip import WORLD_CLIP_MODEL_NAME, WORLD_CLIP_TAG
 
     return OpenCLIPEncoderConfig(**{"model_name": WORLD_CLIP_MODEL_NAME, "pretrained": WORLD_CLIP_TAG, **overrides})
 
@@ -368,7 +367,6 @@ def _resolve_weights(open_clip, model_name: str, pretrained: str | None) -> tupl
     """Classifies ``pretrained`` as ("random", None), ("tag", tag) or ("path", absolute Path)."""
     if pretrained is None or str(pretrained).strip() == "":
         return "random", None
-    from vqff_ns.encoders.world_clip import resolve_bundled_weights
 
     # Weights shipped with vqff_ns (e.g. "vqff-world") are local checkpoints under a short name.
     pretrained = resolve_bundled_weights(model_name, str(pretrained))

@@ -25,6 +25,7 @@ from torch import Tensor
 
 from vqff_ns.eval.config import AblationConfig
 from vqff_ns.quantize.local import normalize
+from vqff_ns.quantize.superpixels import SuperpixelConfig, compute_superpixels, patch_labels
 
 LPIPS_MIN_SIDE = 64
 """PCA images are upsampled (nearest) to at least this many pixels on the short side: AlexNet's five stages need it."""
@@ -208,8 +209,6 @@ class AblationAccumulator:
             self.lpips_message = "LPIPS not requested (--ablation.lpips False)"
 
     def _partition(self, setting: _Setting, image: UInt8[ndarray, "H0 W0 3"], size: tuple[int, int]):
-        from vqff_ns.quantize.superpixels import SuperpixelConfig, compute_superpixels, patch_labels
-
         if setting.kind == "patch":
             return patch_labels(size[0], size[1], setting.value)
         config = SuperpixelConfig(setting.value, self.config.compactness, self.config.superpixel_backend)

@@ -26,7 +26,26 @@ from typing import Any
 
 from rich.console import Console
 
+from vqff_ns.devices import check_device
+from vqff_ns.errors import run_cli
+from vqff_ns.eval import existence as ex
+from vqff_ns.eval import lerf_mask as lm
+from vqff_ns.eval import lerf_ovs as lo
+from vqff_ns.eval import ovs3d as ov
 from vqff_ns.eval.config import PEER_PROTOCOLS, EvalConfig
+from vqff_ns.eval.existence import write_synthetic_existence_labels
+from vqff_ns.eval.fidelity import sample_views
+from vqff_ns.eval.lerf_mask import write_synthetic_lerf_mask
+from vqff_ns.eval.lerf_ovs import write_synthetic_lerf_ovs
+from vqff_ns.eval.metrics import generic_negatives
+from vqff_ns.eval.ovs3d import write_synthetic_ovs3d_scene
+from vqff_ns.eval.report import PEERS, paper_row, peers_markdown, scenes_markdown, write_json
+from vqff_ns.eval.run import _make_synthetic, _negatives, _phrase_embeddings, _progress, machine_info, run_eval
+from vqff_ns.eval.sources import held_out_warnings, precomputed_source, rendered_source, training_frame_names
+from vqff_ns.io import write_atomic
+from vqff_ns.query.masks import QueryEngine
+from vqff_ns.synthetic import AVAILABLE_OBJECTS
+from vqff_ns.vqff import VQFeatureField
 
 CONSOLE = Console(width=120)
 
@@ -41,8 +60,6 @@ class Eval(EvalConfig):
 
     def main(self) -> None:
         from rich.table import Table
-
-        from vqff_ns.eval.run import run_eval
 
         args = sys.argv[1:]
         prefix = "ns-vqff" if args[:1] == ["eval"] else "python -m vqff_ns.eval.cli"
@@ -59,7 +76,6 @@ class Eval(EvalConfig):
             table.add_column(col)
         paper = report["paper"]
         method = report["paper_method"]["name"]
-        from vqff_ns.eval.report import paper_row
 
         for name, fid in report["fidelity"].items():
             row = paper_row(method, name)
@@ -160,9 +176,6 @@ def run_scenes(config: EvalConfig, progress: bool = True, command: str | None = 
     '{scene}' path, a synthetic run or a protocol that is not one peer benchmark."""
     import dataclasses
 
-    from vqff_ns.eval.report import PEERS, scenes_markdown, write_json
-    from vqff_ns.io import write_atomic
-
     if config.protocol in ("paper", "peers") or config.synthetic:
         raise ValueError("--scenes scores one peer protocol (--protocol lerf-ovs, lerf-mask, 3d-ovs or existence) on "
                          "scenes you bring, not --synthetic or --protocol paper/peers")  # fmt: skip
@@ -213,10 +226,6 @@ def run_scenes(config: EvalConfig, progress: bool = True, command: str | None = 
 def _synthetic_layouts(config: EvalConfig, scene, views: list[int]) -> dict[str, Path]:
     """Writes the synthetic world in each requested peer layout (what a user would bring), for the loaders to read:
     one writer per protocol, the same ones ``benchmarks/peer_protocols_benchmark.py`` uses."""
-    from vqff_ns.eval.existence import write_synthetic_existence_labels
-    from vqff_ns.eval.lerf_mask import write_synthetic_lerf_mask
-    from vqff_ns.eval.lerf_ovs import write_synthetic_lerf_ovs
-    from vqff_ns.eval.ovs3d import write_synthetic_ovs3d_scene
 
     out = Path(config.output_dir)
     wanted = _wanted(config)
@@ -255,19 +264,6 @@ def run_peers(config: EvalConfig, progress: bool = True, command: str | None = N
     import numpy as np
     import torch
 
-    from vqff_ns.devices import check_device
-    from vqff_ns.eval import existence as ex
-    from vqff_ns.eval import lerf_mask as lm
-    from vqff_ns.eval import lerf_ovs as lo
-    from vqff_ns.eval import ovs3d as ov
-    from vqff_ns.eval.fidelity import sample_views
-    from vqff_ns.eval.metrics import generic_negatives
-    from vqff_ns.eval.report import PEERS, peers_markdown, write_json
-    from vqff_ns.eval.run import _make_synthetic, _negatives, _phrase_embeddings, machine_info
-    from vqff_ns.io import write_atomic
-    from vqff_ns.query.masks import QueryEngine
-    from vqff_ns.vqff import VQFeatureField
-
     config.validate()
     out = Path(config.output_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -288,7 +284,6 @@ def run_peers(config: EvalConfig, progress: bool = True, command: str | None = N
         layouts = _synthetic_layouts(config, scene, views)
         timings["write_layouts_seconds"] = time.perf_counter() - t
         given = dict(zip(scene.instance_names, scene.embeddings, strict=True))
-        from vqff_ns.synthetic import AVAILABLE_OBJECTS
 
         extra = [n for n in AVAILABLE_OBJECTS if n not in given]  # absent labels: unrelated unit vectors
         given.update(zip(extra, generic_negatives(scene.feature_dim, len(extra), seed=4321), strict=True))
@@ -298,8 +293,6 @@ def run_peers(config: EvalConfig, progress: bool = True, command: str | None = N
         synthetic_negatives = (mean / np.linalg.norm(mean))[None].astype(np.float32)
         description = f"synthetic world ({scene.num_frames} frames), written in each layout under {out}"
     else:
-        from vqff_ns.eval.sources import precomputed_source, rendered_source
-
         vqff = VQFeatureField.load(Path(config.vqff))
         if config.features_dir is not None:
             source = precomputed_source(vqff, Path(config.features_dir), config.images_dir, config.set_name)
@@ -381,8 +374,6 @@ def run_peers(config: EvalConfig, progress: bool = True, command: str | None = N
         timings["existence VQ-FF queries (all frames)"] = time.perf_counter() - t
         jobs["existence"] = (acc, set_name, {i: i for i in range(vqff.num_frames)})
 
-    from vqff_ns.eval.sources import held_out_warnings, training_frame_names
-
     labelled = {n: [vqff.frame_names[i] for i in keys] for n, (_, _, keys) in jobs.items() if n != "existence"}
     warnings = held_out_warnings(labelled, None if pipeline is None else training_frame_names(pipeline))
     for line in warnings:
@@ -390,7 +381,6 @@ def run_peers(config: EvalConfig, progress: bool = True, command: str | None = N
     needed = sorted({i for _, _, keys in jobs.values() for i in keys})
     dense_seconds = {name: 0.0 for name in jobs}
     source.seconds, source.calls = 0.0, 0
-    from vqff_ns.eval.run import _progress
 
     with _progress(progress) as bar, torch.no_grad():
         task = bar.add_task("uncompressed maps", total=len(needed))
@@ -437,8 +427,6 @@ def run_peers(config: EvalConfig, progress: bool = True, command: str | None = N
 def entrypoint() -> None:
     """``python -m vqff_ns.eval.cli``: the same command as ``ns-vqff eval``, same clean errors."""
     import tyro
-
-    from vqff_ns.errors import run_cli
 
     sys.exit(run_cli(tyro.cli(Eval)))
 

@@ -63,6 +63,7 @@ from vqff_ns.eval.lerf_ovs_layout import write_synthetic_lerf_ovs as write_synth
 from vqff_ns.eval.masks import mask_iou
 from vqff_ns.eval.metrics import max_relevancy_pixel
 from vqff_ns.query.baseline import query_maps
+from vqff_ns.query.masks import superpixel_relevancy
 
 Box = tuple[float, float, float, float]
 """(x1, y1, x2, y2) as written in the label file (corners possibly swapped)."""
@@ -431,7 +432,6 @@ def vqff_relevancy(
     feature_set, labels: ndarray, positive: Float[ndarray, " D"], negatives: Float[ndarray, "Q D"], frames: list[int]
 ) -> dict[int, Float[Tensor, "M h w"]]:
     """Per-scale relevancy of some frames through the VQ-FF: the codebook scored once, read through the tables."""
-    from vqff_ns.query.masks import superpixel_relevancy
 
     per_superpixel = superpixel_relevancy(feature_set, positive, negatives, frames)  # [n, M, S]
     out = {}

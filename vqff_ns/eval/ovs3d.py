@@ -39,6 +39,9 @@ from jaxtyping import Bool, Float, Int
 from numpy import ndarray
 from torch import Tensor
 
+from vqff_ns.eval.lerf_ovs import check_same_aspect
+from vqff_ns.io import write_atomic
+
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 LLFF_TO_NERFSTUDIO = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
@@ -143,7 +146,6 @@ def poses_bounds_to_transforms(scene_dir: str | Path, output: str | Path | None 
         ],
     }
     out = Path(output) if output is not None else scene / "transforms.json"
-    from vqff_ns.io import write_atomic
 
     write_atomic(out, json.dumps(data, indent=2).encode())
     return out
@@ -175,8 +177,6 @@ class OVSScene:
         """The view's masks in ``classes`` order (255 = the class, as 3D-OVS reads them), resized (nearest) to
         ``size`` = (H, W) when given; a mask of another aspect ratio than ``size`` raises ValueError."""
         from PIL import Image
-
-        from vqff_ns.eval.lerf_ovs import check_same_aspect
 
         out = []
         for c in self.classes:

@@ -13,6 +13,8 @@ import io
 from pathlib import Path
 from typing import Any
 
+from vqff_ns.io import write_atomic
+
 
 def _figure(nrows: int, ncols: int, size: tuple[float, float]):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -25,8 +27,6 @@ def _figure(nrows: int, ncols: int, size: tuple[float, float]):
 
 
 def _save(fig, path: Path) -> Path:
-    from vqff_ns.io import write_atomic
-
     buf = io.BytesIO()
     fig.tight_layout()
     fig.savefig(buf, format="png")

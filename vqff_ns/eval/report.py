@@ -12,6 +12,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from vqff_ns.io import write_atomic
+
 PAPER: dict[str, dict[str, Any]] = {
     "fidelity": {
         "source": "Table 2 (tab:lerf_comparison), Sec. 5 'Global Quantization': mean cosine of quantized vs "
@@ -84,8 +86,6 @@ def paper_row(method: str | None, set_name: str) -> str | None:
 
 
 def write_json(path: Path, report: dict[str, Any]) -> Path:
-    from vqff_ns.io import write_atomic
-
     write_atomic(Path(path), json.dumps(report, indent=2, default=_json_default).encode())
     return Path(path)
 
@@ -319,8 +319,6 @@ def markdown(report: dict[str, Any]) -> str:
 
 
 def write_markdown(path: Path, report: dict[str, Any]) -> Path:
-    from vqff_ns.io import write_atomic
-
     write_atomic(Path(path), markdown(report).encode())
     return Path(path)
 

@@ -29,12 +29,33 @@ from typing import Any
 import numpy as np
 import torch
 
+from vqff_ns import __version__
+from vqff_ns.devices import check_device
 from vqff_ns.eval.ablation import AblationAccumulator
 from vqff_ns.eval.config import EvalConfig, LocalizationConfig
 from vqff_ns.eval.fidelity import FidelityAccumulator, sample_views
-from vqff_ns.eval.localization import LocalizationAccumulator, ViewTruth
+from vqff_ns.eval.localization import (
+    LocalizationAccumulator,
+    ViewTruth,
+    boxes_from_instance_ids,
+    ids_at_resolution,
+    load_lerf_localization,
+    match_lerf_views,
+)
 from vqff_ns.eval.masks import MaskIoUAccumulator, MaskTruth, mask_truth
-from vqff_ns.eval.sources import EvalSource
+from vqff_ns.eval.memory import memory_table
+from vqff_ns.eval.metrics import generic_negatives, spherical_mean_reference
+from vqff_ns.eval.plots import write_plots
+from vqff_ns.eval.report import PAPER, paper_method, write_json, write_markdown
+from vqff_ns.eval.sources import EvalSource, keyframe_source, precomputed_source, rendered_source, synthetic_source
+from vqff_ns.quantize.config import paper_preset
+from vqff_ns.quantize.local import decoded_cosine, nearest_cells, superpixel_feature_weights
+from vqff_ns.quantize.quantizer import quantize_frames
+from vqff_ns.quantize.stages import quantizer_config_from_dict as from_dict
+from vqff_ns.quantize.superpixels import SuperpixelConfig
+from vqff_ns.query.masks import QueryEngine, canonical_negative_embeddings, embed_text
+from vqff_ns.synthetic import SyntheticScene, SyntheticSceneConfig, load_ground_truth
+from vqff_ns.vqff import VQFeatureField
 
 
 # ---------------------------------------------------------------------- helpers
@@ -63,7 +84,6 @@ def quantizer_config_from_dict(data: dict[str, Any] | None, device: str):
     """The QuantizerConfig a VQ-FF recorded (``metadata['quantization']``), on ``device``; settings it does not record
     take the values of the files made before them (the paper preset's), see
     :func:`vqff_ns.quantize.stages.quantizer_config_from_dict`."""
-    from vqff_ns.quantize.stages import quantizer_config_from_dict as from_dict
 
     try:
         return from_dict(data, device=device)
@@ -76,7 +96,6 @@ def _vqff_pixels_to_feature_grid(accumulator: LocalizationAccumulator, vqff) -> 
     its max-relevancy pixels mapped onto that grid (the feature pixel each lies in)."""
     if vqff.feature_size is None:
         return
-    from vqff_ns.quantize.local import nearest_cells
 
     (h, w), (big_h, big_w) = vqff.feature_size, vqff.image_size
     rows, cols = nearest_cells(big_h, h), nearest_cells(big_w, w)  # the quantizer's 'area' rule
@@ -89,7 +108,6 @@ def _vqff_pixels_to_feature_grid(accumulator: LocalizationAccumulator, vqff) -> 
 def _decoded_cosines(vqff, i: int, set_name: str, original: torch.Tensor, device) -> list[float]:
     """Mean cosine per scale of frame i's decoded maps to its original maps [M, h, w, D] over the label map's pixels
     (for label maps finer than the features: each label pixel against the feature pixel it lies in)."""
-    from vqff_ns.quantize.local import decoded_cosine, superpixel_feature_weights
 
     fs = vqff.feature_set(set_name)
     labels = vqff.labels[i].astype(np.int64)
@@ -139,8 +157,6 @@ def _phrase_embeddings(
     elif given is not None:
         table = given
     elif fs.encoder is not None:
-        from vqff_ns.query.masks import embed_text
-
         table = dict(zip(phrases, embed_text(fs, phrases), strict=True))
     else:
         raise ValueError(
@@ -157,8 +173,6 @@ def _phrase_embeddings(
 
 
 def _negatives(config: LocalizationConfig, fs) -> tuple[np.ndarray, str]:
-    from vqff_ns.eval.metrics import generic_negatives
-
     if config.negatives is not None:
         neg = np.load(config.negatives, allow_pickle=False).astype(np.float32)
         if neg.ndim == 1:
@@ -167,8 +181,6 @@ def _negatives(config: LocalizationConfig, fs) -> tuple[np.ndarray, str]:
             raise ValueError(f"{config.negatives}: negatives must be [Q, {fs.dim}], got {neg.shape}")
         return neg, f"{len(neg)} from {config.negatives}"
     if fs.encoder is not None:
-        from vqff_ns.query.masks import canonical_negative_embeddings
-
         return canonical_negative_embeddings(fs), "LERF's canonical phrases (object, things, stuff, texture)"
     return generic_negatives(fs.dim), "4 fixed random unit vectors (no text encoder: stand-ins for LERF's phrases)"
 
@@ -177,23 +189,17 @@ def _setup_localization(
     config: EvalConfig, vqff, source: EvalSource, views: list[int], pipeline, qconfig, progress: bool
 ) -> _Localization | str:
     """The localization queries, or the reason there are none."""
-    from vqff_ns.eval.localization import boxes_from_instance_ids, ids_at_resolution, load_lerf_localization
 
     loc = config.localization
     set_name = loc.feature_set or vqff.default_set.name
     fs = vqff.feature_set(set_name)
     query_absent = loc.query_absent
     if loc.lerf_dir is not None:
-        from vqff_ns.eval.localization import match_lerf_views
-
         lerf = load_lerf_localization(loc.lerf_dir)
         negatives, neg_text = _negatives(loc, fs)
         positives = _phrase_embeddings(loc, fs, lerf.phrases, None)
         desc = f"LERF annotations in {loc.lerf_dir} ({len(lerf.boxes)} labelled keyframes)"
         if config.load_config is not None:
-            from vqff_ns.eval.sources import keyframe_source
-            from vqff_ns.quantize.quantizer import quantize_frames
-
             kf = keyframe_source(pipeline, vqff, config.load_config, lerf, loc.downscale, set_name, config.output_dir)
             annotated = sorted(lerf.boxes)
             kvqff = quantize_frames(
@@ -215,8 +221,6 @@ def _setup_localization(
 
     if loc.synthetic_gt is not None or config.synthetic:
         if loc.synthetic_gt is not None:
-            from vqff_ns.synthetic import load_ground_truth
-
             gt = load_ground_truth(loc.synthetic_gt)
             lookup = {n: i for i, n in enumerate(gt.frame_names)}
             missing = [n for n in vqff.frame_names if n not in lookup]
@@ -264,12 +268,6 @@ def _setup_localization(
 
 # ---------------------------------------------------------------------- the run
 def _make_synthetic(config: EvalConfig, device: str, progress: bool):
-    from vqff_ns.eval.sources import synthetic_source
-    from vqff_ns.quantize.config import paper_preset
-    from vqff_ns.quantize.quantizer import quantize_frames
-    from vqff_ns.quantize.superpixels import SuperpixelConfig
-    from vqff_ns.synthetic import SyntheticScene, SyntheticSceneConfig
-
     s = config.scene
     scene = SyntheticScene(
         SyntheticSceneConfig(
@@ -324,8 +322,6 @@ def _make_synthetic(config: EvalConfig, device: str, progress: bool):
 
 
 def _time_queries(vqff, set_name: str, positive, negatives, device: str, repeats: int) -> float:
-    from vqff_ns.query.masks import QueryEngine
-
     engine = QueryEngine(vqff, feature_set=set_name, device=device)
     engine.query(positive, negatives)  # warm-up
     seconds = []
@@ -345,13 +341,6 @@ def run_eval(config: EvalConfig, progress: bool = True, command: str | None = No
 
     Returns the report (as written to report.json). Raises ValueError / FileNotFoundError for bad input.
     """
-    from vqff_ns import __version__
-    from vqff_ns.devices import check_device
-    from vqff_ns.eval.memory import memory_table
-    from vqff_ns.eval.report import PAPER, paper_method, write_json, write_markdown
-    from vqff_ns.quantize.quantizer import quantize_frames
-    from vqff_ns.query.masks import QueryEngine
-    from vqff_ns.vqff import VQFeatureField
 
     config.validate()
     device = check_device(config.device)
@@ -365,8 +354,6 @@ def run_eval(config: EvalConfig, progress: bool = True, command: str | None = No
         vqff_path = out / "synthetic.vqff"
         originals_kind = "ground truth"
     else:
-        from vqff_ns.eval.sources import precomputed_source, rendered_source
-
         vqff_path = Path(config.vqff)
         vqff = VQFeatureField.load(vqff_path)
         if config.features_dir is not None:
@@ -455,8 +442,6 @@ def run_eval(config: EvalConfig, progress: bool = True, command: str | None = No
                 if i not in views:
                     continue
                 if vqff.feature_size is not None:  # label maps finer than the features: score at the labels' pixels
-                    from vqff_ns.eval.metrics import spherical_mean_reference
-
                     refs = [spherical_mean_reference(original[m].to(device)) for m in range(fs.num_scales)]
                     for acc, field in [(fidelity[name], vqff)] + [
                         (sweep_fidelity[(a, name)], sv) for a, sv in sweep.items()
@@ -501,8 +486,6 @@ def run_eval(config: EvalConfig, progress: bool = True, command: str | None = No
         if acc.dense_queries:
             timings["dense_query_seconds_per_view"] = acc.dense_seconds / acc.dense_queries
     else:
-        from vqff_ns.eval.metrics import generic_negatives
-
         dim = vqff.feature_set(set0).dim
         positive, negatives = generic_negatives(dim, 1, seed=7)[0], generic_negatives(dim)
     timings["vqff_query_seconds"] = _time_queries(vqff, set0, positive, negatives, str(device), config.query_repeats)
@@ -568,8 +551,6 @@ def run_eval(config: EvalConfig, progress: bool = True, command: str | None = No
         "config": dataclasses.asdict(config),
     }
     if config.plots:
-        from vqff_ns.eval.plots import write_plots
-
         report["plots"] = write_plots(report, out / "plots")
     report["outputs"] = {"json": str(out / "report.json"), "markdown": str(out / "report.md")}
     write_json(out / "report.json", report)

@@ -19,7 +19,13 @@ from typing import Any, Literal
 
 import numpy as np
 
-from vqff_ns.export.exporter import FieldFrameSource  # nerfstudio itself loads only inside load_run
+from vqff_ns.data.precomputed import PrecomputedFeatures
+from vqff_ns.eval.localization import keyframe_cameras
+from vqff_ns.export.exporter import (
+    ExportConfig,
+    FieldFrameSource,  # nerfstudio itself loads only inside load_run
+)
+from vqff_ns.models.protocol import FeatureFieldModel
 from vqff_ns.quantize.quantizer import FeatureSetInfo, FrameInput
 from vqff_ns.runs import load_run
 
@@ -109,7 +115,6 @@ def synthetic_source(scene, feature_device: str = "cpu", set_name: str = "clip")
 
 def precomputed_source(vqff, features_dir: Path, images_dir: Path | None, set_name: str | None) -> EvalSource:
     """The ``<image stem>.npy`` maps a VQ-FF was quantized from (``ns-vqff quantize``), checked against the file."""
-    from vqff_ns.data.precomputed import PrecomputedFeatures
 
     name = set_name or vqff.default_set.name
     fs = vqff.feature_set(name)
@@ -155,8 +160,6 @@ def precomputed_source(vqff, features_dir: Path, images_dir: Path | None, set_na
 
 
 def _export_config(load_config: Path, vqff, output: Path, downscale: float, split: str, sets: list[str]):
-    from vqff_ns.export.exporter import ExportConfig
-
     return ExportConfig(
         load_config=load_config,
         output=output,
@@ -170,7 +173,6 @@ def _export_config(load_config: Path, vqff, output: Path, downscale: float, spli
 
 def _with_output_name(pipeline, config, vqff):
     """Models without the multi-scale seam were exported by output name: one single-scale set."""
-    from vqff_ns.models.protocol import FeatureFieldModel
 
     if isinstance(pipeline.model, FeatureFieldModel):
         return config
@@ -241,8 +243,6 @@ class KeyframeFieldSource(FieldFrameSource):
         super().__init__(pipeline, config)
 
     def _cameras(self):
-        from vqff_ns.eval.localization import keyframe_cameras
-
         self.frame_names = list(self._lerf.names)
         return keyframe_cameras(self._lerf), []
 

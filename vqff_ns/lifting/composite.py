@@ -21,8 +21,12 @@ import tyro
 from jaxtyping import Float
 from torch import Tensor
 
+from vqff_ns.devices import check_device
+from vqff_ns.errors import SceneMismatchError
+from vqff_ns.identity import SCENE_KEY, check_images
+from vqff_ns.io import load_image
 from vqff_ns.lifting.editors import EditorConfigs, EditView, RecolourEditorConfig
-from vqff_ns.lifting.masks import LiftingMaskConfig
+from vqff_ns.lifting.masks import LiftingMaskConfig, LiftingMasks
 
 PER_FRAME_FILE_KEYS: tuple[str, ...] = ("mask_path", "depth_file_path")
 """Per-frame files of transforms.json copied unchanged into the composited dataset."""
@@ -137,12 +141,6 @@ def write_composited_dataset(config: CompositeConfig, progress: bool = True) -> 
         SceneMismatchError: the VQ-FF was made from other images (its frames' content hashes differ).
     """
     from PIL import Image
-
-    from vqff_ns.devices import check_device
-    from vqff_ns.errors import SceneMismatchError
-    from vqff_ns.identity import SCENE_KEY, check_images
-    from vqff_ns.io import load_image
-    from vqff_ns.lifting.masks import LiftingMasks
 
     data, output = Path(config.data), Path(config.output)
     transforms_path = data / "transforms.json"

@@ -37,9 +37,10 @@ from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttrib
 from nerfstudio.utils.rich_utils import CONSOLE
 from torch import Tensor
 
+from vqff_ns.devices import check_device
 from vqff_ns.lifting.composite import composite, like, to_float
 from vqff_ns.lifting.editors import EditorConfigs, EditView, InstructPix2PixEditorConfig, resize_image
-from vqff_ns.lifting.masks import LiftingMaskConfig
+from vqff_ns.lifting.masks import LiftingMaskConfig, LiftingMasks
 
 
 @dataclass
@@ -75,9 +76,6 @@ class SemanticLifting:
         known_names: Sequence[str] | None = None,
         device: str | torch.device = "cpu",
     ) -> None:
-        from vqff_ns.devices import check_device
-        from vqff_ns.lifting.masks import LiftingMasks
-
         if config.mode not in ("semantic", "naive"):
             raise ValueError(f"unknown lifting mode {config.mode!r}; use 'semantic' or 'naive'")
         if config.edit_every < 1 or config.edits_per_update < 1:

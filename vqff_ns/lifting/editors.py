@@ -31,6 +31,9 @@ from jaxtyping import Float
 from nerfstudio.configs.base_config import InstantiateConfig
 from torch import Tensor
 
+from vqff_ns.devices import check_device
+from vqff_ns.io import load_image
+
 IMAGE_EXTENSIONS: tuple[str, ...] = (".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff")
 """File endings the folder editor reads (case-insensitive)."""
 
@@ -150,8 +153,6 @@ class FolderEditor(Editor):
         return self.files[name]
 
     def edit(self, image: Float[Tensor, "H W 3"], view: EditView) -> Float[Tensor, "H W 3"]:
-        from vqff_ns.io import load_image
-
         path = self.path(view.name)
         edited = torch.from_numpy(load_image(path).astype(np.float32) / 255.0).to(image.device)
         if edited.shape[:2] != image.shape[:2]:
@@ -297,7 +298,6 @@ class InstructPix2PixEditor(Editor):
     def _load(self) -> None:
         if self._pipe is not None:
             return
-        from vqff_ns.devices import check_device
 
         diffusers = self.import_diffusers()
         check_device(self.device)

@@ -26,6 +26,12 @@ import torch.nn.functional as F
 from jaxtyping import Bool, Float
 from torch import Tensor
 
+from vqff_ns.devices import as_tensor, check_device
+from vqff_ns.query.io import load_embedding_file
+from vqff_ns.query.masks import QueryEngine
+from vqff_ns.query.relevancy import resolve_threshold
+from vqff_ns.vqff import VQFeatureField
+
 if TYPE_CHECKING:
     from vqff_ns.vqff import VQFeatureField
 
@@ -176,11 +182,6 @@ class LiftingMasks:
         device: str | torch.device = "cpu",
         vqff: VQFeatureField | None = None,
     ) -> None:
-        from vqff_ns.devices import check_device
-        from vqff_ns.query.masks import QueryEngine
-        from vqff_ns.query.relevancy import resolve_threshold
-        from vqff_ns.vqff import VQFeatureField
-
         self.config = config
         self.device = check_device(device)
         if config.dilation < 0 or config.feather < 0:
@@ -243,7 +244,6 @@ class LiftingMasks:
 
     def relevancy_map(self, i: int) -> Float[Tensor, "h w"]:
         """Relevancy of every map pixel of image ``i`` at its chosen scale, on ``device``."""
-        from vqff_ns.devices import as_tensor
 
         labels = as_tensor(self.vqff.labels[self.frames[i]], self.device, torch.long)
         return self._relevancy[i].to(self.device)[labels]
@@ -262,7 +262,6 @@ class LiftingMasks:
 
 def _query_embeddings(engine, config: LiftingMaskConfig):
     """(positive [D], negatives [Q, D] or None for the canonical phrases) from the config's prompt fields."""
-    from vqff_ns.query.io import load_embedding_file
 
     if (config.prompt is None) == (config.prompt_embedding is None):
         raise ValueError(

@@ -21,6 +21,7 @@ from torch import Tensor
 
 from vqff_ns.models.lpips import lazy_lpips
 from vqff_ns.models.splats import rasterize_splats, seed_colours_off_cuda, splat_colours, splat_view
+from vqff_ns.render.rasterize import resolve_backend
 
 
 @dataclass
@@ -45,8 +46,6 @@ class EditSplatfactoModel(SplatfactoModel):
             super().populate_modules()
 
     def _uses_gsplat(self) -> bool:
-        from vqff_ns.render.rasterize import resolve_backend
-
         return resolve_backend(self.config.rasterize_backend, self.means.device) == "gsplat"
 
     def get_outputs(self, camera: Cameras) -> dict[str, Tensor | list]:

@@ -21,7 +21,9 @@ from jaxtyping import Float, UInt8
 from numpy import ndarray
 
 from vqff_ns.errors import FormatError, InputError, OutputExistsError, SceneMismatchError
-from vqff_ns.io import png_bytes, write_atomic
+from vqff_ns.identity import SCENE_KEY, check_images
+from vqff_ns.io import IMAGE_SUFFIXES, load_image, png_bytes, write_atomic
+from vqff_ns.quantize.superpixels import resize_image
 from vqff_ns.query.relevancy import CANONICAL_NEGATIVES, check_query_vectors
 from vqff_ns.vqff import VQFFFormatError, check_frame_name
 
@@ -150,7 +152,6 @@ def overlay_images(vqff: VQFeatureField, images_dir: Path | None = None) -> Over
         InputError: ``images_dir`` is not a folder.
         SceneMismatchError: frames without an image, or images of another scene.
     """
-    from vqff_ns.identity import SCENE_KEY, check_images
 
     none = [None] * vqff.num_frames
     if images_dir is None:
@@ -196,7 +197,6 @@ def overlay_images(vqff: VQFeatureField, images_dir: Path | None = None) -> Over
 
 def _images_by_frame(folder: Path, vqff: VQFeatureField, what: str) -> dict[str, Path]:
     """Frame name -> image file of ``folder`` (by file stem; the file names recorded in the file break ties)."""
-    from vqff_ns.io import IMAGE_SUFFIXES
 
     recorded = {Path(n).stem: n for n in vqff.metadata.get("image_files", []) if isinstance(n, str)}
     by_stem: dict[str, list[Path]] = {}
@@ -341,8 +341,6 @@ def write_query_outputs(
         OutputExistsError: ``output_dir`` holds files the query did not write that it would overwrite.
         InputError, SceneMismatchError: from :func:`overlay_images`.
     """
-    from vqff_ns.io import load_image
-    from vqff_ns.quantize.superpixels import resize_image
 
     output_dir = Path(output_dir)
     images = overlay_images(vqff, images_dir) if overlays or images_dir is not None else None

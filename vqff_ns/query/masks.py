@@ -26,6 +26,8 @@ from jaxtyping import Bool, Float, Int
 from numpy import ndarray
 from torch import Tensor
 
+from vqff_ns.devices import as_tensor, check_device
+from vqff_ns.distributed import current
 from vqff_ns.errors import InputError
 from vqff_ns.query.relevancy import CANONICAL_NEGATIVES, check_query_vectors, relevancy
 
@@ -207,9 +209,6 @@ class QueryEngine:
         scales: Sequence[int] | None = None,
         distributed: DistributedContext | None = None,
     ) -> None:
-        from vqff_ns.devices import as_tensor, check_device
-        from vqff_ns.distributed import current
-
         self.vqff = vqff
         self.feature_set = vqff.feature_set(feature_set)
         self.distributed = distributed or current()

@@ -10,7 +10,13 @@ from pathlib import Path
 
 from rich.console import Console
 
-from vqff_ns.errors import InputError
+from vqff_ns.data.ply import write_ply
+from vqff_ns.errors import InputError, OutputExistsError
+from vqff_ns.query.io import load_query_embeddings
+from vqff_ns.query.masks import QueryEngine
+from vqff_ns.query.points import relevancy_colours, relevancy_points
+from vqff_ns.query.relevancy import resolve_threshold
+from vqff_ns.vqff import VQFeatureField
 
 CONSOLE = Console(width=120)
 
@@ -54,14 +60,6 @@ class Points:
         import warnings
 
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-        from vqff_ns.data.ply import write_ply
-        from vqff_ns.errors import OutputExistsError
-        from vqff_ns.query.io import load_query_embeddings
-        from vqff_ns.query.masks import QueryEngine
-        from vqff_ns.query.points import relevancy_colours, relevancy_points
-        from vqff_ns.query.relevancy import resolve_threshold
-        from vqff_ns.vqff import VQFeatureField
 
         if self.output.is_dir():
             raise InputError(f"--output {self.output} is a directory; give a file path such as {self.output / 'p.ply'}")

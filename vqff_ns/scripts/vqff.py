@@ -18,12 +18,23 @@ import tyro
 from rich.console import Console
 from rich.table import Table
 
+from vqff_ns.data.depth import DepthFrames, load_cameras
+from vqff_ns.data.precomputed import PrecomputedFeatures, features_encoder_spec
+from vqff_ns.distributed import distributed_session
+from vqff_ns.encoders.openclip import OpenCLIPEncoderConfig
 from vqff_ns.eqa.cli import EQABatch, SelectFrames
-from vqff_ns.errors import InputError
+from vqff_ns.errors import InputError, run_cli
 from vqff_ns.eval.cli import Eval
-from vqff_ns.export.exporter import ExportConfig
+from vqff_ns.export.exporter import ExportConfig, export
+from vqff_ns.identity import SCENE_KEY, scene_record
 from vqff_ns.lifting.cli import Composite
 from vqff_ns.quantize.config import QuantizerConfig
+from vqff_ns.quantize.quantizer import FeatureSetInfo, quantize_frames
+from vqff_ns.quantize.shards import check_output
+from vqff_ns.query.io import load_query_embeddings, query_record, write_query_outputs
+from vqff_ns.query.masks import QueryEngine
+from vqff_ns.query.relevancy import resolve_threshold
+from vqff_ns.recipes.pipeline import ENCODER_SPEC_FILE, write_synthetic_dataset
 from vqff_ns.scripts.points import Points
 from vqff_ns.scripts.presets import (
     DEFAULT_PRESET,
@@ -39,6 +50,7 @@ from vqff_ns.scripts.presets import (
     resolve_preset,
 )
 from vqff_ns.synthetic.world_clip.train import WorldCLIPTrainConfig
+from vqff_ns.vqff import VQFeatureField
 
 CONSOLE = Console(width=120)
 
@@ -57,7 +69,6 @@ class EncoderArgs:
     def spec(self, device: str = "cpu") -> dict | None:
         if self.clip_model is None:
             return None
-        from vqff_ns.encoders.openclip import OpenCLIPEncoderConfig
 
         encoder = OpenCLIPEncoderConfig(
             model_name=self.clip_model, pretrained=self.clip_pretrained, model_config=self.clip_model_config
@@ -101,9 +112,6 @@ class Quantize:
     """torch.distributed backend under torchrun (default: nccl on CUDA, gloo on CPU); unused in one process."""
 
     def main(self) -> None:
-        from vqff_ns.distributed import distributed_session
-        from vqff_ns.quantize.shards import check_output
-
         # Settings that cannot work are refused here, before any work.
         config = checked(resolve_preset(self.preset, self.quantizer))
         check_output(self.output, resume=self.resume, overwrite=self.overwrite)
@@ -111,10 +119,6 @@ class Quantize:
             self._run(config, ctx)
 
     def _run(self, config, ctx) -> None:
-        from vqff_ns.data.precomputed import PrecomputedFeatures, features_encoder_spec
-        from vqff_ns.identity import SCENE_KEY, scene_record
-        from vqff_ns.quantize.quantizer import FeatureSetInfo, quantize_frames
-
         source = PrecomputedFeatures(self.images_dir, self.features_dir, set_name=self.set_name)
         frames, depth_job = self._with_depth(source)
         scales = self.scales if self.scales is not None else [float(i) for i in range(source.num_scales)]
@@ -170,7 +174,6 @@ class Quantize:
             raise InputError(
                 "--depth-dir needs the cameras of its depth maps: pass --cameras transforms.json (nerfstudio's)"
             )
-        from vqff_ns.data.depth import DepthFrames, load_cameras
 
         frames = DepthFrames(source, self.depth_dir, load_cameras(self.cameras), self.depth_type, self.depth_scale)
         if frames.missing:
@@ -221,18 +224,11 @@ class Query:
     gloo on CPU); unused in one process."""
 
     def main(self) -> None:
-        from vqff_ns.distributed import distributed_session
-
         with distributed_session(self.device, self.backend) as ctx:
             self._run(ctx)
 
     def _run(self, ctx) -> None:
         import warnings
-
-        from vqff_ns.query.io import load_query_embeddings, query_record, write_query_outputs
-        from vqff_ns.query.masks import QueryEngine
-        from vqff_ns.query.relevancy import resolve_threshold
-        from vqff_ns.vqff import VQFeatureField
 
         t0 = time.perf_counter()
         vqff = VQFeatureField.load(self.vqff)
@@ -280,9 +276,6 @@ class Export:
     """torch.distributed backend under torchrun (default: nccl on CUDA, gloo on CPU); unused in one process."""
 
     def main(self) -> None:
-        from vqff_ns.distributed import distributed_session
-        from vqff_ns.quantize.shards import check_output
-
         # Everything that can be refused is refused before the run loads (minutes on a big scene).
         config = self.checked_config()
         check_output(config.output, resume=config.resume, overwrite=self.overwrite)
@@ -298,8 +291,6 @@ class Export:
         return config if config.quantizer == quantizer else dataclasses.replace(config, quantizer=quantizer)
 
     def _run(self, ctx, config: ExportConfig) -> None:
-        from vqff_ns.export.exporter import export
-
         vqff, stats = export(config, progress=ctx.is_main, distributed=ctx)
         if not ctx.is_main:
             return
@@ -329,8 +320,6 @@ class Info:
     """Print JSON instead of a table."""
 
     def main(self) -> None:
-        from vqff_ns.vqff import VQFeatureField
-
         vqff = VQFeatureField.load(self.path)
         if self.json:
             print(json.dumps(info_dict(vqff), indent=2))
@@ -373,8 +362,6 @@ class Synth:
     """Replace the synthetic scene already in --output-dir (its files are removed first)."""
 
     def main(self) -> None:
-        from vqff_ns.recipes.pipeline import ENCODER_SPEC_FILE, write_synthetic_dataset
-
         scene, folder, spec = write_synthetic_dataset(
             self.output_dir,
             dict(
@@ -448,7 +435,7 @@ class Demo:
     """torch CPU threads (None: torch's default, all cores)."""
 
     def main(self) -> None:
-        from vqff_ns.recipes.demo import DEFAULT_ITERATIONS, resolve_teacher, run_demo
+        from vqff_ns.recipes.demo import DEFAULT_ITERATIONS, resolve_teacher, run_demo  # nerfstudio's trainer
 
         teacher = resolve_teacher(self.field, self.teacher)
         iterations = self.iterations or DEFAULT_ITERATIONS[(self.field, teacher)]
@@ -566,7 +553,6 @@ def parse_args(args: Sequence[str] | None = None):
 
 def run(command) -> int:
     """Runs a parsed subcommand through the one error boundary (:func:`vqff_ns.errors.run_cli`)."""
-    from vqff_ns.errors import run_cli
 
     return run_cli(command, CONSOLE)
 

@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from jaxtyping import Float, Int, UInt8
 from torch import Tensor
 
+from vqff_ns.synthetic.layouts import ORBIT_CAMERAS
 from vqff_ns.synthetic.scene import AVAILABLE_OBJECTS, SyntheticScene, SyntheticSceneConfig
 from vqff_ns.synthetic.world_clip.vocabulary import class_names
 
@@ -75,8 +76,6 @@ def scene_config(config: WorldViewsConfig, k: int) -> SyntheticSceneConfig:
     base["arc_start_degrees"] = float(rng.uniform(0.0, 360.0))
     orbit = config.orbit_every > 0 and k % config.orbit_every == config.orbit_every - 1
     if orbit:
-        from vqff_ns.synthetic.layouts import ORBIT_CAMERAS
-
         base["layout"] = "orbit"
         if k < config.default_cameras:
             return SyntheticSceneConfig(**{**base, **ORBIT_CAMERAS})
