@@ -36,6 +36,38 @@ OVERSIZED_ALLOWED: dict[str, str] = {}
 """Modules over MAX_MODULE_LINES for now (path relative to the repository -> what is to be split out)."""
 
 
+LOCAL_IMPORTS_SKIPPED = (
+    "vqff_ns/quantize/",
+    "vqff_ns/export/exporter.py",
+    "vqff_ns/fields/",
+    "vqff_ns/models/",
+    "vqff_ns/kernels/",
+    "vqff_ns/viewer/",
+)
+"""Files whose function-local imports the check below does not cover yet: other engineers edit them this round."""
+
+LOCAL_IMPORTS_ALLOWED: dict[tuple[str, str], str] = {
+    ("vqff_ns/__init__.py", "vqff_ns.vqff"): "the package re-exports lazily: `import vqff_ns` loads no numpy",
+    ("vqff_ns/eqa/cli.py", "vqff_ns.eqa.outputs"): "the EQA CLI loads no numpy, torch or PIL before main()",
+    ("vqff_ns/eqa/cli.py", "vqff_ns.eqa.selection"): "the EQA CLI loads no numpy, torch or PIL before main()",
+    ("vqff_ns/eqa/cli.py", "vqff_ns.vqff"): "the EQA CLI loads no numpy, torch or PIL before main()",
+    ("vqff_ns/eqa/openeqa.py", "vqff_ns.eqa.outputs"): "the EQA CLI imports openeqa: no numpy before main()",
+    ("vqff_ns/eqa/openeqa.py", "vqff_ns.eqa.selection"): "the EQA CLI imports openeqa: no numpy before main()",
+    ("vqff_ns/eqa/openeqa.py", "vqff_ns.io"): "the EQA CLI imports openeqa: no numpy before main()",
+    ("vqff_ns/eqa/openeqa.py", "vqff_ns.query.masks"): "the EQA CLI imports openeqa: no torch before main()",
+    ("vqff_ns/eqa/openeqa.py", "vqff_ns.vqff"): "the EQA CLI imports openeqa: no numpy before main()",
+    ("vqff_ns/query/masks.py", "vqff_ns.encoders"): "the text encoders load nerfstudio and open_clip",
+    ("vqff_ns/query/masks.py", "vqff_ns.encoders.openclip"): "the text encoders load nerfstudio and open_clip",
+    ("vqff_ns/runs.py", "vqff_ns.data.dataparser"): "nerfstudio's data parsers, only to load a run",
+    (
+        "vqff_ns/scripts/vqff.py",
+        "vqff_ns.recipes.demo",
+    ): "nerfstudio's trainer and splatfacto: seconds at every ns-vqff",
+}
+"""Function-local imports of the package that stay (file, imported module -> why): a heavy library behind the module,
+or an entry module kept cheap. A file's other dependencies on the package are imported at its top (STYLE 11)."""
+
+
 def module_paths(root: Path, package: str) -> dict[str, Path]:
     """Dotted module name -> file of every module of ``package`` (a folder under ``root``)."""
     out = {}
@@ -79,6 +111,28 @@ class _Imports(ast.NodeVisitor):
     def visit_ImportFrom(self, node: ast.ImportFrom) -> None:
         assert node.level == 0, "vqff_ns uses absolute imports"
         self._add([node.module or ""] + [f"{node.module}.{a.name}" for a in node.names])
+
+
+def function_local_imports(modules: dict[str, Path], package: str, root: Path) -> set[tuple[str, str]]:
+    """(file relative to ``root``, imported module) of every import of ``package`` inside a function."""
+    found = set()
+    for path in modules.values():
+        for fn in ast.walk(ast.parse(path.read_text())):
+            if not isinstance(fn, ast.FunctionDef | ast.AsyncFunctionDef):
+                continue
+            for node in ast.walk(fn):
+                names = [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+                names += [a.name for a in node.names] if isinstance(node, ast.Import) else []
+                found.update(
+                    (path.relative_to(root).as_posix(), n) for n in names if n == package or n.startswith(package + ".")
+                )
+    return found
+
+
+def local_imports_not_allowed(
+    found: set[tuple[str, str]], allowed: dict[tuple[str, str], str], skipped: tuple[str, ...]
+) -> list[tuple[str, str]]:
+    return sorted(k for k in found if k not in allowed and not k[0].startswith(skipped))
 
 
 def import_graphs(modules: dict[str, Path], package: str) -> tuple[dict[str, set[str]], dict[str, set[str]]]:
@@ -187,6 +241,17 @@ def test_modules_are_at_most_600_lines():
     assert not stale, f"allowed oversized modules that are no longer over {MAX_MODULE_LINES} lines: {stale}"
 
 
+def test_the_packages_own_imports_are_at_the_top_of_files():
+    found = function_local_imports(MODULES, "vqff_ns", PACKAGE.parent)
+    local = local_imports_not_allowed(found, LOCAL_IMPORTS_ALLOWED, LOCAL_IMPORTS_SKIPPED)
+    assert not local, (
+        "imports of vqff_ns inside functions (import them at the top of the file, or add the pair to "
+        f"LOCAL_IMPORTS_ALLOWED with its reason): {local}"
+    )
+    stale = sorted(k for k in LOCAL_IMPORTS_ALLOWED if k not in found)
+    assert not stale, f"LOCAL_IMPORTS_ALLOWED entries no longer imported inside a function: {stale}"
+
+
 def _write(root: Path, files: dict[str, str]) -> None:
     for name, text in files.items():
         path = root / name
@@ -249,3 +314,30 @@ def test_the_checker_sees_function_level_imports():
     )
     assert visitor.names == ["vqff_ns.query.masks", "vqff_ns.query.masks.QueryEngine"]
     assert visitor.type_only == ["vqff_ns.runs"]
+
+
+def test_the_local_import_check_catches_a_planted_one(tmp_path):
+    """A method's import of the package is reported; an allowed pair, a skipped folder, a top-level import and one of
+    another package are not."""
+    _write(
+        tmp_path,
+        {
+            "planted/__init__.py": "",
+            "planted/low.py": "X = 1\n",
+            "planted/top.py": "from planted.low import X\n",
+            "planted/user.py": "import json\nclass C:\n    def m(self):\n        import json\n"
+            "        from planted.low import X\n        return X\n",
+            "planted/allowed.py": "def f():\n    from planted import low\n    return low\n",
+            "planted/theirs/__init__.py": "",
+            "planted/theirs/a.py": "async def g():\n    import planted.low\n",
+        },
+    )
+    modules = module_paths(tmp_path, "planted")
+    found = function_local_imports(modules, "planted", tmp_path)
+    assert found == {
+        ("planted/user.py", "planted.low"),
+        ("planted/allowed.py", "planted"),
+        ("planted/theirs/a.py", "planted.low"),
+    }
+    allowed = {("planted/allowed.py", "planted"): "planted re-exports lazily"}
+    assert local_imports_not_allowed(found, allowed, ("planted/theirs/",)) == [("planted/user.py", "planted.low")]
