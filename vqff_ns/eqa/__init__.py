@@ -9,6 +9,7 @@ Example::
 
     from vqff_ns.eqa import select_relevant_frames, write_selection
     result = select_relevant_frames(vqff, "Is the microwave door closed?")   # keywords: "microwave door"
+    # settings: select_relevant_frames(..., config=SelectionConfig(max_frames=20, min_area=0.05))
     write_selection(result, vqff, "out/")   # selection.json, frames/, contact_sheet.png
 
 Importing this package is cheap: names are resolved on first access.
@@ -23,6 +24,9 @@ _EXPORTS = {
     "ChatKeywordExtractor": "vqff_ns.eqa.keywords",
     "ChatKeywordExtractorConfig": "vqff_ns.eqa.keywords",
     "KeywordExtractor": "vqff_ns.eqa.keywords",
+    "KeywordExtractorConfig": "vqff_ns.eqa.keywords",
+    "OutputConfig": "vqff_ns.eqa.config",
+    "SelectionConfig": "vqff_ns.eqa.config",
     "PAPER_KEYWORD_PROMPT": "vqff_ns.eqa.keywords",
     "RuleKeywordExtractor": "vqff_ns.eqa.keywords",
     "FrameSelection": "vqff_ns.eqa.selection",
@@ -33,6 +37,7 @@ _EXPORTS = {
     "SelectionOutputs": "vqff_ns.eqa.outputs",
     "make_contact_sheet": "vqff_ns.eqa.outputs",
     "write_selection": "vqff_ns.eqa.outputs",
+    "EQABatchConfig": "vqff_ns.eqa.openeqa",
     "EQABatchReport": "vqff_ns.eqa.openeqa",
     "EQAQuestion": "vqff_ns.eqa.openeqa",
     "OpenAIChatVLMClient": "vqff_ns.eqa.openeqa",
