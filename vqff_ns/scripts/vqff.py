@@ -18,24 +18,39 @@ import tyro
 from rich.console import Console
 from rich.table import Table
 
+from vqff_ns.data.depth import DepthFrames, load_cameras
+from vqff_ns.data.precomputed import PrecomputedFeatures, features_encoder_spec
+from vqff_ns.distributed import distributed_session
+from vqff_ns.encoders.openclip import OpenCLIPEncoderConfig
 from vqff_ns.eqa.cli import EQABatch, SelectFrames
-from vqff_ns.errors import InputError
+from vqff_ns.errors import InputError, run_cli
 from vqff_ns.eval.cli import Eval
-from vqff_ns.export.exporter import ExportConfig
+from vqff_ns.export.exporter import ExportConfig, export
+from vqff_ns.identity import SCENE_KEY, scene_record
 from vqff_ns.lifting.cli import Composite
+from vqff_ns.quantize.config import QuantizerConfig
+from vqff_ns.quantize.quantizer import FeatureSetInfo, quantize_frames
+from vqff_ns.quantize.shards import check_output
+from vqff_ns.query.io import load_query_embeddings, query_record, write_query_outputs
+from vqff_ns.query.masks import QueryEngine
+from vqff_ns.query.relevancy import resolve_threshold
+from vqff_ns.recipes.pipeline import ENCODER_SPEC_FILE, write_synthetic_dataset
 from vqff_ns.scripts.points import Points
 from vqff_ns.scripts.presets import (
+    DEFAULT_PRESET,
     PresetFlag,
     QuantizerFlags,
     checked,
     checks_deferred,
-    current_preset,
     default_device,
-    default_quantizer,
-    parse_with_preset,
+    mark_parsed,
+    on_preset,
+    preset_in,
+    preset_quantizer,
     resolve_preset,
 )
 from vqff_ns.synthetic.world_clip.train import WorldCLIPTrainConfig
+from vqff_ns.vqff import VQFeatureField
 
 CONSOLE = Console(width=120)
 
@@ -54,19 +69,11 @@ class EncoderArgs:
     def spec(self, device: str = "cpu") -> dict | None:
         if self.clip_model is None:
             return None
-        from vqff_ns.encoders.openclip import OpenCLIPEncoderConfig
 
         encoder = OpenCLIPEncoderConfig(
             model_name=self.clip_model, pretrained=self.clip_pretrained, model_config=self.clip_model_config
         ).setup(device=device)
         return encoder.spec()
-
-
-def parse_args(args: Sequence[str] | None = None):
-    """The subcommand of ``ns-vqff`` parsed from ``args`` (default ``sys.argv[1:]``). ``--preset`` is read first, so
-    that the quantizer flags default to the preset's values and every other flag overrides one of them (also in
-    ``--help``)."""
-    return parse_with_preset(lambda argv: tyro.cli(Commands, args=argv), sys.argv[1:] if args is None else args)
 
 
 @dataclass
@@ -94,8 +101,8 @@ class Quantize:
     the distance along each pixel's ray."""
     depth_scale: float = 1.0
     """Multiplies --depth-dir's values into the units of --cameras' poses (e.g. 0.001 for millimetres)."""
-    preset: PresetFlag = field(default_factory=current_preset)
-    quantizer: QuantizerFlags = field(default_factory=default_quantizer)
+    preset: PresetFlag = DEFAULT_PRESET
+    quantizer: QuantizerFlags = field(default_factory=preset_quantizer)
     encoder: Annotated[EncoderArgs, tyro.conf.OmitArgPrefixes] = field(default_factory=EncoderArgs)
     resume: bool = False
     """Continue an interrupted run from its last finished batch (with any number of torchrun ranks)."""
@@ -105,9 +112,6 @@ class Quantize:
     """torch.distributed backend under torchrun (default: nccl on CUDA, gloo on CPU); unused in one process."""
 
     def main(self) -> None:
-        from vqff_ns.distributed import distributed_session
-        from vqff_ns.quantize.shards import check_output
-
         # Settings that cannot work are refused here, before any work.
         config = checked(resolve_preset(self.preset, self.quantizer))
         check_output(self.output, resume=self.resume, overwrite=self.overwrite)
@@ -115,10 +119,6 @@ class Quantize:
             self._run(config, ctx)
 
     def _run(self, config, ctx) -> None:
-        from vqff_ns.data.precomputed import PrecomputedFeatures, features_encoder_spec
-        from vqff_ns.identity import SCENE_KEY, scene_record
-        from vqff_ns.quantize.quantizer import FeatureSetInfo, quantize_frames
-
         source = PrecomputedFeatures(self.images_dir, self.features_dir, set_name=self.set_name)
         frames, depth_job = self._with_depth(source)
         scales = self.scales if self.scales is not None else [float(i) for i in range(source.num_scales)]
@@ -174,7 +174,6 @@ class Quantize:
             raise InputError(
                 "--depth-dir needs the cameras of its depth maps: pass --cameras transforms.json (nerfstudio's)"
             )
-        from vqff_ns.data.depth import DepthFrames, load_cameras
 
         frames = DepthFrames(source, self.depth_dir, load_cameras(self.cameras), self.depth_type, self.depth_scale)
         if frames.missing:
@@ -225,18 +224,11 @@ class Query:
     gloo on CPU); unused in one process."""
 
     def main(self) -> None:
-        from vqff_ns.distributed import distributed_session
-
         with distributed_session(self.device, self.backend) as ctx:
             self._run(ctx)
 
     def _run(self, ctx) -> None:
         import warnings
-
-        from vqff_ns.query.io import load_query_embeddings, query_record, write_query_outputs
-        from vqff_ns.query.masks import QueryEngine
-        from vqff_ns.query.relevancy import resolve_threshold
-        from vqff_ns.vqff import VQFeatureField
 
         t0 = time.perf_counter()
         vqff = VQFeatureField.load(self.vqff)
@@ -277,16 +269,13 @@ class Export:
     ]
     """What to render and how to quantize it: the library's ExportConfig, one flag per field (its quantizer's
     defaults: the --preset's; --device: CUDA when available, else the CPU)."""
-    preset: PresetFlag = field(default_factory=current_preset)
+    preset: PresetFlag = DEFAULT_PRESET
     overwrite: bool = False
     """Replace an existing --output (without it an existing file is refused)."""
     backend: Literal["nccl", "gloo"] | None = None
     """torch.distributed backend under torchrun (default: nccl on CUDA, gloo on CPU); unused in one process."""
 
     def main(self) -> None:
-        from vqff_ns.distributed import distributed_session
-        from vqff_ns.quantize.shards import check_output
-
         # Everything that can be refused is refused before the run loads (minutes on a big scene).
         config = self.checked_config()
         check_output(config.output, resume=config.resume, overwrite=self.overwrite)
@@ -302,8 +291,6 @@ class Export:
         return config if config.quantizer == quantizer else dataclasses.replace(config, quantizer=quantizer)
 
     def _run(self, ctx, config: ExportConfig) -> None:
-        from vqff_ns.export.exporter import export
-
         vqff, stats = export(config, progress=ctx.is_main, distributed=ctx)
         if not ctx.is_main:
             return
@@ -333,8 +320,6 @@ class Info:
     """Print JSON instead of a table."""
 
     def main(self) -> None:
-        from vqff_ns.vqff import VQFeatureField
-
         vqff = VQFeatureField.load(self.path)
         if self.json:
             print(json.dumps(info_dict(vqff), indent=2))
@@ -377,8 +362,6 @@ class Synth:
     """Replace the synthetic scene already in --output-dir (its files are removed first)."""
 
     def main(self) -> None:
-        from vqff_ns.recipes.pipeline import ENCODER_SPEC_FILE, write_synthetic_dataset
-
         scene, folder, spec = write_synthetic_dataset(
             self.output_dir,
             dict(
@@ -452,7 +435,7 @@ class Demo:
     """torch CPU threads (None: torch's default, all cores)."""
 
     def main(self) -> None:
-        from vqff_ns.recipes.demo import DEFAULT_ITERATIONS, resolve_teacher, run_demo
+        from vqff_ns.recipes.demo import DEFAULT_ITERATIONS, resolve_teacher, run_demo  # nerfstudio's trainer
 
         teacher = resolve_teacher(self.field, self.teacher)
         iterations = self.iterations or DEFAULT_ITERATIONS[(self.field, teacher)]
@@ -532,25 +515,44 @@ def print_info(vqff, path: Path) -> None:
         )
 
 
-Commands = Union[
-    Annotated[Quantize, tyro.conf.subcommand("quantize")],
-    Annotated[Query, tyro.conf.subcommand("query")],
-    Annotated[Export, tyro.conf.subcommand("export")],
-    Annotated[Info, tyro.conf.subcommand("info")],
-    Annotated[Points, tyro.conf.subcommand("points")],
-    Annotated[SelectFrames, tyro.conf.subcommand("select-frames")],
-    Annotated[EQABatch, tyro.conf.subcommand("eqa-batch")],
-    Annotated[Synth, tyro.conf.subcommand("synth")],
-    Annotated[Composite, tyro.conf.subcommand("composite")],
-    Annotated[Eval, tyro.conf.subcommand("eval")],
-    Annotated[Demo, tyro.conf.subcommand("demo")],
-    Annotated[WorldCLIPTrainConfig, tyro.conf.subcommand("train-world-clip")],
-]
+def commands(preset: str = DEFAULT_PRESET):
+    """The subcommands of ``ns-vqff``, those that quantize with their defaults on ``preset`` (tyro's default
+    instances: the flags then override single values of it, and ``--help`` shows the preset's)."""
+    missing = tyro.MISSING
+    quantize = Quantize(missing, missing, missing, preset=preset, quantizer=on_preset(QuantizerConfig, preset))
+    export = Export(on_preset(ExportConfig, preset, load_config=missing, output=missing), preset=preset)
+    return Union[
+        Annotated[Quantize, tyro.conf.subcommand("quantize", default=quantize)],
+        Annotated[Query, tyro.conf.subcommand("query")],
+        Annotated[Export, tyro.conf.subcommand("export", default=export)],
+        Annotated[Info, tyro.conf.subcommand("info")],
+        Annotated[Points, tyro.conf.subcommand("points")],
+        Annotated[SelectFrames, tyro.conf.subcommand("select-frames")],
+        Annotated[EQABatch, tyro.conf.subcommand("eqa-batch")],
+        Annotated[Synth, tyro.conf.subcommand("synth")],
+        Annotated[Composite, tyro.conf.subcommand("composite")],
+        Annotated[Eval, tyro.conf.subcommand("eval")],
+        Annotated[Demo, tyro.conf.subcommand("demo")],
+        Annotated[WorldCLIPTrainConfig, tyro.conf.subcommand("train-world-clip")],
+    ]
+
+
+Commands = commands()
+"""The subcommands on the default preset (``tyro.cli(Commands)`` cannot apply another ``--preset``: use
+:func:`parse_args`)."""
+
+
+def parse_args(args: Sequence[str] | None = None):
+    """The subcommand of ``ns-vqff`` parsed from ``args`` (default ``sys.argv[1:]``). ``--preset`` is read first, so
+    that the quantizer flags default to the preset's values and every other flag overrides one of them (also in
+    ``--help``)."""
+    args = list(sys.argv[1:] if args is None else args)
+    preset = preset_in(args)
+    return mark_parsed(tyro.cli(commands(preset), args=args), preset)
 
 
 def run(command) -> int:
     """Runs a parsed subcommand through the one error boundary (:func:`vqff_ns.errors.run_cli`)."""
-    from vqff_ns.errors import run_cli
 
     return run_cli(command, CONSOLE)
 
