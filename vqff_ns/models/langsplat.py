@@ -34,6 +34,7 @@ from __future__ import annotations
 import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Literal
 
 import torch
@@ -63,6 +64,9 @@ class VQFFLangSplatModelConfig(SplatfactoModelConfig):
     """Model class to instantiate."""
     latent_dim: int = 8
     """Latent channels per Gaussian and level (LangSplat: 3); 3 levels of 8 plus RGB rasterize as 27 -> 32 channels."""
+    viewer_vqff: Path | None = None
+    """A .vqff export of this run with depth (ns-vqff export) whose prompt points the viewer's "Show 3D points"
+    draws; None: typed into the viewer's "3D points VQ-FF" box."""
     decoder_hidden_dims: tuple[int, ...] = (64, 128)
     """Hidden layer widths of the latent -> CLIP decoder MLP (shared by the levels)."""
     language_cosine_weight: float = 1.0
@@ -145,8 +149,10 @@ class VQFFLangSplatModel(SplatfactoModel):
         self.viewer_relevancy = RelevancyPrompt(
             self,
             hint="Text query; shows the 'relevancy' (level with the highest peak) and 'relevancy_composited' outputs",
+            vqff_path=self.config.viewer_vqff,
         )
-        self.relevancy_prompt = self.viewer_relevancy.text_box
+        for name, element in self.viewer_relevancy.viewer_elements().items():  # relevancy_prompt: the box
+            setattr(self, name, element)
 
     @property
     def language_latents(self) -> Tensor:

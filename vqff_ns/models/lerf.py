@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Literal, NamedTuple
 
 import numpy as np
@@ -81,6 +82,9 @@ class VQFFLerfModelConfig(NerfactoModelConfig):
     """Largest world scale rendered for export and relevancy with a CLIP-pyramid teacher (LERF: 1.5)."""
     num_feature_scales: int = 30
     """Number of scales of default_feature_scales(), used by export and the viewer's relevancy (LERF: 30)."""
+    viewer_vqff: Path | None = None
+    """A .vqff export of this run with depth (ns-vqff export) whose prompt points the viewer's "Show 3D points"
+    draws; None: typed into the viewer's "3D points VQ-FF" box."""
     feature_heads_autocast: Literal["off", "float16", "bfloat16"] = "float16"
     """Precision of the CLIP and DINO heads in render_feature_scales / render_feature_sets on CUDA (the export): the
     heads are most of the export's render time and run on tensor cores under autocast; off evaluates them in
@@ -172,8 +176,9 @@ class VQFFLerfModel(LerfFeatureRendering, NerfactoModel):
 
         # Viewer (vqff_ns.viewer.relevancy): a prompt box, found by nerfstudio's viewer among the model's
         # attributes; while a prompt is set, relevancy at every default scale is rendered as extra outputs.
-        self.viewer_relevancy = RelevancyPrompt(self)
-        self.relevancy_prompt = self.viewer_relevancy.text_box
+        self.viewer_relevancy = RelevancyPrompt(self, vqff_path=self.config.viewer_vqff)
+        for name, element in self.viewer_relevancy.viewer_elements().items():  # relevancy_prompt: the box
+            setattr(self, name, element)
 
     def set_kernel_backend(self, backend: Literal["auto", "triton", "torch"]) -> None:
         """Sets ``config.kernel_backend`` and turns every torch hash grid of the model (nerfacto's density grid and

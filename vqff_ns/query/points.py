@@ -130,6 +130,15 @@ def to_capture_frame(
     return (np.asarray(points, dtype=np.float64) / scale - translation) @ np.linalg.inv(rotation).T
 
 
+def to_dataparser_frame(
+    points: Float[ndarray, "*P 3"], transform: Float[ndarray, "3 4"], scale: float
+) -> Float[ndarray, "*P 3"]:
+    """Points of the capture's frame in the dataparser's (nerfstudio's world, where its viewer draws the training
+    cameras): ``scale * (transform @ [p, 1])``, the inverse of :func:`to_capture_frame`."""
+    rotation, translation = transform[:, :3], transform[:, 3]
+    return scale * (np.asarray(points, dtype=np.float64) @ rotation.T + translation)
+
+
 def default_voxel_size(vqff: VQFeatureField, scale: float = 1.0) -> float:
     """:data:`VOXEL_PIXELS` pixels' footprint (depth / focal length) at the median depth over the views, in
     capture units (depths divided by the dataparser ``scale``)."""

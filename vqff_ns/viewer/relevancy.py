@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any, Protocol
 
 import torch
@@ -22,6 +23,7 @@ from nerfstudio.utils.rich_utils import CONSOLE
 from torch import Tensor
 
 from vqff_ns.query.relevancy import CANONICAL_NEGATIVES, relevancy
+from vqff_ns.viewer.points import RelevancyPointCloud
 
 
 class PromptedField(Protocol):
@@ -58,6 +60,11 @@ class PromptRelevancy:
     def active(self) -> bool:
         """Whether a prompt is set (relevancy outputs are rendered)."""
         return self._query is not None
+
+    @property
+    def embeddings(self) -> tuple[Tensor, Tensor] | None:
+        """The current prompt's (positive [D], negatives [Q, D]) embeddings; None without a prompt."""
+        return self._query
 
     def set_prompt(self, prompt: str, device: str | torch.device) -> None:
         """Embeds ``prompt`` (an empty prompt turns relevancy off).
@@ -123,6 +130,8 @@ class RelevancyPrompt:
         hint: the text box's hint.
         feature: the feature set prompts are scored against.
         negatives: negative phrases (LERF's canonical negatives).
+        vqff_path: a .vqff export of the run with depth, whose prompt points ``points`` shows (None: typed into
+            its file box in the viewer).
     """
 
     def __init__(
@@ -131,6 +140,7 @@ class RelevancyPrompt:
         hint: str = "Text query; shows the 'relevancy' and 'relevancy_composited' outputs",
         feature: str = "clip",
         negatives: Sequence[str] = CANONICAL_NEGATIVES,
+        vqff_path: Path | None = None,
     ) -> None:
         from nerfstudio.viewer.viewer_elements import ViewerText
 
@@ -138,6 +148,13 @@ class RelevancyPrompt:
         self.feature = feature
         self._scorer = PromptRelevancy(None, negatives)
         self.text_box = ViewerText(PROMPT_BOX, "", cb_hook=self._on_text, hint=hint)
+        self.points = RelevancyPointCloud(lambda: self._scorer.embeddings, vqff_path, feature)
+        """The prompt's 3D points ("Show 3D points", off by default)."""
+
+    def viewer_elements(self) -> dict[str, Any]:
+        """Every element the model shows, by the attribute name it holds it as: the prompt box
+        (``relevancy_prompt``) and the 3D points' (``relevancy_prompt_points*``, sorted after it)."""
+        return {"relevancy_prompt": self.text_box, **self.points.elements("relevancy_prompt")}
 
     @property
     def prompt(self) -> str:
@@ -159,6 +176,7 @@ class RelevancyPrompt:
         if spec != self._scorer.encoder_spec:  # first prompt, or a spec loaded from a checkpoint since
             self._scorer = PromptRelevancy(spec, self._scorer.negatives)
         self._scorer.set_prompt(prompt, device=self.field.device)
+        self.points.refresh()
 
     def _on_text(self, element) -> None:
         """The text box's callback: a prompt that cannot be embedded is reported and ignored (the viewer runs on)."""
