@@ -9,8 +9,8 @@
    hides the training cameras, types the prompt into the "Relevancy prompt" box, picks the ``relevancy`` output
    (or ``relevancy_composited``), and saves a screenshot once a full-resolution render of it has arrived.
 4. With ``--relevancy-out``, also saves that render's relevancy as the viewer sent it, cropped to the training
-   camera's frame (``relevancy`` [H, W], ``frame_name``; an .npz), to score against ground truth
-   (``tests/test_demo.py``).
+   camera's frame (``relevancy`` [H, W], ``frame_name``) and whole (``relevancy_full``, the browser's aspect; an
+   .npz), to score against ground truth (``tests/test_demo.py``).
 
     python benchmarks/viewer_screenshot.py --prompt cat --output docs/images/vqff_lerf_viewer.png
 
@@ -415,6 +415,7 @@ def main() -> None:
             np.savez(
                 args.relevancy_out,
                 relevancy=crop_to_camera(relevancy, dataset.cameras[0:1]),
+                relevancy_full=relevancy,
                 frame_name=np.array(Path(dataset.image_filenames[0]).stem),
             )
             print(f"wrote {args.relevancy_out}", file=sys.stderr)

@@ -49,6 +49,11 @@ VIEWER_CONTRAST_FLOOR = 0.25
 """Mean viewer relevancy on the cat's pixels minus that on the rest, on every camera (measured 0.44 to 0.78)."""
 VIEWER_IOU_FLOOR = 0.4
 """IoU of the viewer's relevancy > the demo threshold vs the cat's pixels, on every camera (measured 0.63 to 0.79)."""
+VIEWER_DARK_LEVEL = 0.25
+"""Dark in the browser's picture: below this share of the normalized colormap's range."""
+VIEWER_BRIGHT_OUTSIDE_CEILING = 0.15
+"""Share of the pixels outside the cat that the browser's picture may paint above VIEWER_DARK_LEVEL (camera 0's view:
+0.69 when empty space scored 0.5, 0.04 since it scores 0; a 160x100 render on the dev VM)."""
 
 
 def cli(*args) -> int:
@@ -178,4 +183,12 @@ def test_viewer_in_the_browser_lights_up_the_prompted_object(world_demo, tmp_pat
     relevancy = sent["relevancy"]
     gt = downsample_mask(gt, relevancy.shape)
     contrast, iou = _contrast_and_iou(relevancy, gt, report["threshold"])
+    # The picture as the viewer paints it: its "Normalize" colormap stretches the whole render's range; outside the
+    # cat it must stay dark (a flat 0.5 over empty space, painted mid-range, fails this and still passes contrast).
+    full = sent["relevancy_full"]
+    shown = (relevancy - full.min()) / max(float(full.max() - full.min()), 1e-6)
+    bright_outside = float((shown[~gt] > VIEWER_DARK_LEVEL).mean())
+    print(f"browser: contrast {contrast:.3f}, IoU {iou:.3f}, bright outside the cat {bright_outside:.3f}")
     assert contrast > VIEWER_CONTRAST_FLOOR, (contrast, iou)
+    assert bright_outside < VIEWER_BRIGHT_OUTSIDE_CEILING, bright_outside
+    assert float(shown[gt].mean()) > 2 * VIEWER_DARK_LEVEL, float(shown[gt].mean())  # the cat is lit

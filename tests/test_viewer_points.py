@@ -181,3 +181,21 @@ def test_show_3d_points_without_a_file_with_depth_says_so_in_one_line(room, caps
     # Typing a good file's path draws the points at once.
     _set(points.file_box, str(path))
     assert list(viser_scene.nodes) == [POINT_CLOUD_NAME], points.status.value
+
+
+def test_a_zero_embedding_empty_space_has_relevancy_zero_not_one_half(room):
+    """A ray through empty space renders the zero embedding, which LERF's relevancy scores exactly 0.5 (equal logits
+    against every phrase); the viewer scores it 0, so its normalized colormap paints empty space dark."""
+    from vqff_ns.query.relevancy import relevancy as lerf_relevancy
+    from vqff_ns.viewer.relevancy import PromptRelevancy
+
+    _, spec, _, _ = room
+    scorer = PromptRelevancy(spec)
+    scorer.set_prompt(PROMPT, device="cpu")
+    positive, negatives = scorer.embeddings
+    unit = torch.nn.functional.normalize(torch.randn(5, positive.shape[0]), dim=-1)
+    embeddings = torch.cat([unit, torch.zeros(3, positive.shape[0]), positive[None]]).view(3, 3, -1)
+    scores = scorer(embeddings).view(-1)
+    assert float(lerf_relevancy(torch.zeros(1, positive.shape[0]), positive, negatives)[0]) == pytest.approx(0.5)
+    torch.testing.assert_close(scores[:5], lerf_relevancy(unit, positive, negatives))
+    assert scores[5:8].tolist() == [0.0, 0.0, 0.0] and float(scores[8]) > 0.5

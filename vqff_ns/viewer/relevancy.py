@@ -38,6 +38,9 @@ class PromptedField(Protocol):
 
 PROMPT_BOX = "Relevancy prompt"
 """Label of the viewer's prompt text box."""
+EMPTY_EMBEDDING_NORM = 1e-6
+"""A rendered embedding is unit-norm where the field has weight on the ray and zero where it has none; below this
+norm it counts as none (relevancy 0)."""
 
 
 class PromptRelevancy:
@@ -92,13 +95,18 @@ class PromptRelevancy:
         self.prompt, self._query = prompt, (positive, negatives)
 
     def __call__(self, embeddings: Float[Tensor, "*bs D"]) -> Float[Tensor, " *bs"]:
-        """LERF relevancy in (0, 1) of each embedding to the current prompt."""
+        """LERF relevancy in (0, 1) of each embedding to the current prompt; 0 for a zero embedding (a ray through
+        empty space, where the field renders no feature)."""
         query = self._query
         if query is None:
             raise RuntimeError("no prompt is set")
         positive, negatives = query
         flat = embeddings.reshape(-1, embeddings.shape[-1])
-        return relevancy(flat, positive.to(flat.device), negatives.to(flat.device)).view(embeddings.shape[:-1])
+        scores = relevancy(flat, positive.to(flat.device), negatives.to(flat.device))
+        # A zero embedding scores exactly 0.5 (equal logits against every phrase), which the viewer's normalized
+        # colormap paints mid-range over every empty region (outside the scene box); nothing there is the prompt.
+        scores = torch.where(flat.norm(dim=-1) > EMPTY_EMBEDDING_NORM, scores, torch.zeros_like(scores))
+        return scores.view(embeddings.shape[:-1])
 
 
 def relevancy_images(
