@@ -11,6 +11,9 @@
 4. With ``--relevancy-out``, also saves that render's relevancy as the viewer sent it, cropped to the training
    camera's frame (``relevancy`` [H, W], ``frame_name``) and whole (``relevancy_full``, the browser's aspect; an
    .npz), to score against ground truth (``tests/test_demo.py``).
+5. With ``--points-vqff``, after the screenshot: types that file into the "3D points VQ-FF" box, checks "Show 3D
+   points", waits for the prompt's point cloud, unchecks it and waits for its removal (the count drawn goes into
+   the .npz as ``points_drawn``).
 
     python benchmarks/viewer_screenshot.py --prompt cat --output docs/images/vqff_lerf_viewer.png
 
@@ -264,6 +267,40 @@ _BUTTON_CENTRE_JS = """
 """
 
 
+def type_into(browser: Browser, label: str, text: str) -> None:
+    """Types into the text box of that label as a user does: click the box, type, press Enter."""
+    x, y = browser.js(_INPUT_CENTRE_JS % json.dumps(label))
+    browser.click(x, y)
+    browser.call("Input.insertText", text=text)
+    typed = browser.js("document.activeElement && document.activeElement.value")
+    print(f"typed {typed!r} into {label!r}", file=sys.stderr)
+    for kind in ("keyDown", "keyUp"):
+        browser.call("Input.dispatchKeyEvent", type=kind, key="Enter", code="Enter", windowsVirtualKeyCode=13)
+
+
+def show_points(browser: Browser, model, vqff: Path, timeout: float) -> tuple[int, str]:
+    """Types the VQ-FF's path into the "3D points VQ-FF" box, checks "Show 3D points" in the browser and waits for
+    the point cloud (``vqff_ns.viewer.points``), then unchecks it and waits for its removal; returns the points drawn
+    and the status line."""
+    points = model.viewer_relevancy.points
+    type_into(browser, "3D points VQ-FF", str(vqff))
+    browser.click(*browser.js(_INPUT_CENTRE_JS % json.dumps("Show 3D points")))
+    deadline = time.time() + timeout
+    while not points.shown:
+        if time.time() > deadline:
+            raise TimeoutError(f"no 3D points were drawn: {points.status.value}")
+        time.sleep(0.2)
+    drawn, status = points.drawn_points, str(points.status.value)
+    print(f"'Show 3D points': {status}", file=sys.stderr)
+    browser.click(*browser.js(_INPUT_CENTRE_JS % json.dumps("Show 3D points")))
+    while points.shown:
+        if time.time() > deadline:
+            raise TimeoutError("unchecking 'Show 3D points' did not remove the points")
+        time.sleep(0.2)
+    print("unchecked 'Show 3D points': the points are removed", file=sys.stderr)
+    return drawn, status
+
+
 def drive(
     browser: Browser, url: str, viewer, pipeline, prompt: str, option: str, output: Path, timeout: float
 ) -> np.ndarray:
@@ -287,14 +324,7 @@ def drive(
         time.sleep(0.2)
     print("moved the view to training camera 0 and hid the training cameras", file=sys.stderr)
 
-    # Type the prompt as a user does: click the box, type, press Enter.
-    x, y = browser.js(_INPUT_CENTRE_JS % json.dumps("Relevancy prompt"))
-    browser.click(x, y)
-    browser.call("Input.insertText", text=prompt)
-    typed = browser.js("document.activeElement && document.activeElement.value")
-    print(f"typed {typed!r} into the prompt box", file=sys.stderr)
-    for kind in ("keyDown", "keyUp"):
-        browser.call("Input.dispatchKeyEvent", type=kind, key="Enter", code="Enter", windowsVirtualKeyCode=13)
+    type_into(browser, "Relevancy prompt", prompt)
     deadline = time.time() + timeout
     while model.viewer_relevancy.prompt != prompt:  # vqff_ns.viewer.relevancy.RelevancyPrompt
         if time.time() > deadline:
@@ -380,6 +410,12 @@ def main() -> None:
     )
     parser.add_argument("--output", type=Path, default=Path("docs/images/vqff_lerf_viewer.png"))
     parser.add_argument("--relevancy-out", type=Path, default=None, help="also save the shown relevancy (.npz)")
+    parser.add_argument(
+        "--points-vqff",
+        type=Path,
+        default=None,
+        help="after the screenshot, show and hide the prompt's 3D points of this VQ-FF (the run's export, with depth)",
+    )
     parser.add_argument("--work-dir", type=Path, default=Path("bench_out/viewer_screenshot"))
     parser.add_argument("--iterations", type=int, default=300, help="training iterations (the demo's default)")
     parser.add_argument("--frames", type=int, default=24)
@@ -407,6 +443,8 @@ def main() -> None:
         try:
             url = f"http://127.0.0.1:{port}"
             relevancy = drive(browser, url, viewer, pipeline, args.prompt, args.view, args.output, args.timeout)
+            if args.points_vqff is not None:
+                drawn, status = show_points(browser, pipeline.model, args.points_vqff, args.timeout)
         finally:
             browser.close()
         if args.relevancy_out is not None:
@@ -416,6 +454,7 @@ def main() -> None:
                 args.relevancy_out,
                 relevancy=crop_to_camera(relevancy, dataset.cameras[0:1]),
                 relevancy_full=relevancy,
+                **({} if args.points_vqff is None else {"points_drawn": drawn, "points_status": np.array(status)}),
                 frame_name=np.array(Path(dataset.image_filenames[0]).stem),
             )
             print(f"wrote {args.relevancy_out}", file=sys.stderr)

@@ -12,7 +12,9 @@ records. Then:
   the pipeline, its value and callback) and the "relevancy" output of ``get_outputs_for_camera`` (what the viewer
   renders and colours) is scored on training cameras against the cat's ground-truth pixels;
 - with a Chromium on the machine, ``benchmarks/viewer_screenshot.py`` drives the real viewer in the browser on the
-  same run and the relevancy image the viewer sent is scored the same way (skipped without Chromium).
+  same run and the relevancy image the viewer sent is scored the same way, and must stay dark outside the cat as
+  the viewer paints it; then "Show 3D points" on the run's export draws the prompt's points and unchecking removes
+  them (skipped without Chromium).
 """
 
 from __future__ import annotations
@@ -172,6 +174,7 @@ def test_viewer_in_the_browser_lights_up_the_prompted_object(world_demo, tmp_pat
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "viewer_screenshot.py"
     shot, record = tmp_path / "viewer.png", tmp_path / "viewer_relevancy.npz"
     args = ["--load-config", report["run_config"], "--prompt", PROMPT, "--output", shot, "--relevancy-out", record]
+    args += ["--points-vqff", report["vqff"]]  # then "Show 3D points" on the run's export, and off again
     # The script bounds each of its waits (900 s); this bound is above their sum so a stuck step names itself.
     proc = subprocess.run([sys.executable, str(script), *map(str, args)], capture_output=True, text=True, timeout=2400)
     assert proc.returncode == 0, proc.stderr[-4000:]
@@ -192,3 +195,5 @@ def test_viewer_in_the_browser_lights_up_the_prompted_object(world_demo, tmp_pat
     assert contrast > VIEWER_CONTRAST_FLOOR, (contrast, iou)
     assert bright_outside < VIEWER_BRIGHT_OUTSIDE_CEILING, bright_outside
     assert float(shown[gt].mean()) > 2 * VIEWER_DARK_LEVEL, float(shown[gt].mean())  # the cat is lit
+    # "Show 3D points" drew the prompt's points (the script waited for them, then for their removal on uncheck).
+    assert int(sent["points_drawn"]) > 0, str(sent["points_status"])

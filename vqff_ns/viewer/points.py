@@ -81,6 +81,9 @@ class RelevancyPointCloud:
         self._engine: QueryEngine | None = None
         self._loaded: str | None = None
         self._handle = None
+        self._drawn: tuple | None = None  # (prompt, threshold, file) of the cloud in the scene
+        self.drawn_points = 0
+        """Points in the scene now (0 when none is shown)."""
         self._lock = threading.RLock()
         self._setting_threshold = False
 
@@ -140,6 +143,7 @@ class RelevancyPointCloud:
         return vqff
 
     def _remove(self) -> None:
+        self._drawn, self.drawn_points = None, 0
         if self._handle is not None:
             self._handle.remove()
             self._handle = None
@@ -169,6 +173,10 @@ class RelevancyPointCloud:
             from nerfstudio.viewer.viewer import VISER_NERFSTUDIO_SCALE_RATIO
 
             threshold = float(self.threshold.value)
+            key = (query, threshold, self._loaded)
+            drawn = self._drawn
+            if drawn is not None and drawn[0] is query and drawn[1:] == key[1:]:
+                return  # a repeated callback (viser runs them on its own threads, later)
             positive, negatives = (t.detach().float().cpu() for t in query)
             try:
                 result = self._engine.query(positive, negatives, threshold=threshold)
@@ -189,4 +197,5 @@ class RelevancyPointCloud:
                     point_size=float(points.voxel_size * scale * VISER_NERFSTUDIO_SCALE_RATIO),
                     point_shape="circle",
                 )
+            self._drawn, self.drawn_points = key, len(xyz)
             self._say(f"{len(xyz)} points above {threshold:.2f} (of {len(points.xyz)} voxels)")
