@@ -74,7 +74,7 @@ class RelevancyPointCloud:
             cb_hook=lambda _: self._on_file(),
             hint="A .vqff export of this run with depth (ns-vqff export stores it by default)",
         )
-        self.threshold = ViewerSlider(POINTS_THRESHOLD, 0.5, 0.0, 0.99, 0.01, cb_hook=lambda _: self._on_threshold())
+        self.threshold = ViewerSlider(POINTS_THRESHOLD, 0.5, 0.0, 1.0, 0.01, cb_hook=lambda _: self._on_threshold())
         self.status = ViewerText(POINTS_STATUS, "off", disabled=True)
         self.control = ViewerControl()  # the viewer sets it up (its viser server) when it starts
         self._vqff: VQFeatureField | None = None
