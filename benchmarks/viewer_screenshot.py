@@ -423,6 +423,13 @@ def main() -> None:
     parser.add_argument(
         "--scales", type=int, default=8, help="scales of the viewer's relevancy (the run's 30 are slow on a CPU)"
     )
+    parser.add_argument(
+        "--max-res",
+        type=int,
+        default=256,
+        help="the viewer's 'Max res' of a full-resolution render (nerfstudio's 512 takes minutes per render on a CPU; "
+        "the demo's images are 96x72)",
+    )
     parser.add_argument("--size", type=int, nargs=2, default=(1280, 800), metavar=("W", "H"))
     parser.add_argument("--timeout", type=float, default=900.0)
     args = parser.parse_args()
@@ -437,6 +444,7 @@ def main() -> None:
         config_path = train(args.work_dir, args.iterations, args.frames)
     port = free_port()
     viewer, pipeline = start_viewer(config_path, port, args.scales)
+    viewer.control_panel._max_res.value = args.max_res  # the panel's "Max res" slider (no public setter)
     code = 1
     try:
         browser = Browser(*args.size)
