@@ -12,7 +12,9 @@ records. Then:
   the pipeline, its value and callback) and the "relevancy" output of ``get_outputs_for_camera`` (what the viewer
   renders and colours) is scored on training cameras against the cat's ground-truth pixels;
 - with a Chromium on the machine, ``benchmarks/viewer_screenshot.py`` drives the real viewer in the browser on the
-  same run and the relevancy image the viewer sent is scored the same way (skipped without Chromium).
+  same run and the relevancy image the viewer sent is scored the same way, and must stay dark outside the cat as
+  the viewer paints it; then "Show 3D points" on the run's export draws the prompt's points and unchecking removes
+  them (skipped without Chromium).
 """
 
 from __future__ import annotations
@@ -49,6 +51,11 @@ VIEWER_CONTRAST_FLOOR = 0.25
 """Mean viewer relevancy on the cat's pixels minus that on the rest, on every camera (measured 0.44 to 0.78)."""
 VIEWER_IOU_FLOOR = 0.4
 """IoU of the viewer's relevancy > the demo threshold vs the cat's pixels, on every camera (measured 0.63 to 0.79)."""
+VIEWER_DARK_LEVEL = 0.25
+"""Dark in the browser's picture: below this share of the normalized colormap's range."""
+VIEWER_BRIGHT_OUTSIDE_CEILING = 0.15
+"""Share of the pixels outside the cat that the browser's picture may paint above VIEWER_DARK_LEVEL (camera 0's view:
+0.69 when empty space scored 0.5, 0.04 since it scores 0; a 160x100 render on the dev VM)."""
 
 
 def cli(*args) -> int:
@@ -167,6 +174,7 @@ def test_viewer_in_the_browser_lights_up_the_prompted_object(world_demo, tmp_pat
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "viewer_screenshot.py"
     shot, record = tmp_path / "viewer.png", tmp_path / "viewer_relevancy.npz"
     args = ["--load-config", report["run_config"], "--prompt", PROMPT, "--output", shot, "--relevancy-out", record]
+    args += ["--points-vqff", report["vqff"]]  # then "Show 3D points" on the run's export, and off again
     # The script bounds each of its waits (900 s); this bound is above their sum so a stuck step names itself.
     proc = subprocess.run([sys.executable, str(script), *map(str, args)], capture_output=True, text=True, timeout=2400)
     assert proc.returncode == 0, proc.stderr[-4000:]
@@ -178,4 +186,14 @@ def test_viewer_in_the_browser_lights_up_the_prompted_object(world_demo, tmp_pat
     relevancy = sent["relevancy"]
     gt = downsample_mask(gt, relevancy.shape)
     contrast, iou = _contrast_and_iou(relevancy, gt, report["threshold"])
+    # The picture as the viewer paints it: its "Normalize" colormap stretches the whole render's range; outside the
+    # cat it must stay dark (a flat 0.5 over empty space, painted mid-range, fails this and still passes contrast).
+    full = sent["relevancy_full"]
+    shown = (relevancy - full.min()) / max(float(full.max() - full.min()), 1e-6)
+    bright_outside = float((shown[~gt] > VIEWER_DARK_LEVEL).mean())
+    print(f"browser: contrast {contrast:.3f}, IoU {iou:.3f}, bright outside the cat {bright_outside:.3f}")
     assert contrast > VIEWER_CONTRAST_FLOOR, (contrast, iou)
+    assert bright_outside < VIEWER_BRIGHT_OUTSIDE_CEILING, bright_outside
+    assert float(shown[gt].mean()) > 2 * VIEWER_DARK_LEVEL, float(shown[gt].mean())  # the cat is lit
+    # "Show 3D points" drew the prompt's points (the script waited for them, then for their removal on uncheck).
+    assert int(sent["points_drawn"]) > 0, str(sent["points_status"])
