@@ -36,17 +36,17 @@ OVERSIZED_ALLOWED: dict[str, str] = {}
 """Modules over MAX_MODULE_LINES for now (path relative to the repository -> what is to be split out)."""
 
 
-LOCAL_IMPORTS_SKIPPED = (
-    "vqff_ns/quantize/",
-    "vqff_ns/export/exporter.py",
-    "vqff_ns/fields/",
-    "vqff_ns/models/",
-    "vqff_ns/kernels/",
-    "vqff_ns/viewer/",
-)
-"""Files whose function-local imports the check below does not cover yet: other engineers edit them this round."""
+LOCAL_IMPORTS_SKIPPED: tuple[str, ...] = ()
+"""Files whose function-local imports the check below does not cover (none)."""
 
 LOCAL_IMPORTS_ALLOWED: dict[tuple[str, str], str] = {
+    (
+        "vqff_ns/kernels/hashgrid.py",
+        "vqff_ns.kernels",
+    ): "the Triton kernel bodies import triton: only where a kernel runs",
+    ("vqff_ns/kernels/heads.py", "vqff_ns.kernels"): "the Triton kernel bodies import triton: only where a kernel runs",
+    ("vqff_ns/quantize/superpixels.py", "vqff_ns.quantize.local"): "SLIC runs on numpy: torch only for the guide",
+    ("vqff_ns/viewer/relevancy.py", "vqff_ns.encoders"): "open_clip, only when a prompt is typed in the viewer",
     ("vqff_ns/__init__.py", "vqff_ns.vqff"): "the package re-exports lazily: `import vqff_ns` loads no numpy",
     ("vqff_ns/eqa/cli.py", "vqff_ns.eqa.outputs"): "the EQA CLI loads no numpy, torch or PIL before main()",
     ("vqff_ns/eqa/cli.py", "vqff_ns.eqa.selection"): "the EQA CLI loads no numpy, torch or PIL before main()",

@@ -41,7 +41,8 @@ from torch import Tensor
 
 from vqff_ns.distributed import DistributedContext, current
 from vqff_ns.errors import InputError
-from vqff_ns.identity import SCENE_KEY
+from vqff_ns.identity import SCENE_KEY, scene_record
+from vqff_ns.io import image_size, load_image
 from vqff_ns.models.protocol import FeatureFieldModel, as_feature_field
 from vqff_ns.quantize.quantizer import FeatureSetInfo, FrameInput, FrameSource, QuantizerConfig, quantize_frames
 from vqff_ns.runs import load_run
@@ -296,8 +297,6 @@ class FieldFrameSource(FrameSource):
             _sync(self.device)
             self.stats.add("render_rgb", time.perf_counter() - t)
             return image
-        from vqff_ns.io import load_image
-
         return load_image(self.image_paths[i])
 
     @torch.no_grad()
@@ -347,9 +346,6 @@ class FieldFrameSource(FrameSource):
 
     def scene_record(self) -> dict[str, Any] | None:
         """``metadata["scene"]`` of the exported views: their dataset image files (None if some are missing)."""
-        from vqff_ns.identity import scene_record
-        from vqff_ns.io import image_size
-
         if not self.image_paths or not all(p.is_file() for p in self.image_paths):
             return None
         return scene_record(self.image_paths, image_size(self.image_paths[0]), self.frame_names)

@@ -12,6 +12,9 @@ from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel
 from torch import Tensor
 from torch.nn import Parameter
 
+from vqff_ns.render.cameras import world_to_camera
+from vqff_ns.render.rasterize import rasterize
+
 
 @contextlib.contextmanager
 def seed_colours_off_cuda(model: SplatfactoModel) -> Iterator[None]:
@@ -41,8 +44,6 @@ def splat_view(
     Camera optimizer (training), crop box (eval), resolution schedule; returns (viewmats, Ks, W, H, crop ids or
     None) and records ``model.last_size`` as splatfacto does, or None when the crop box holds no Gaussian.
     """
-    from vqff_ns.render.cameras import world_to_camera
-
     if model.training:
         if camera.shape[0] != 1:
             raise ValueError(f"training renders one camera at a time, got {camera.shape[0]}")
@@ -89,8 +90,6 @@ def rasterize_splats(
     splatfacto does: the view's crop applied to the Gaussians and to ``colors`` / ``features`` (per Gaussian), the
     rasterization info kept in ``model.info`` and, in training, the densification strategy's pre-backward step.
     Returns (render, alpha)."""
-    from vqff_ns.render.rasterize import rasterize
-
     viewmats, Ks, W, H, crop_ids = view
 
     def crop(x: Tensor) -> Tensor:
