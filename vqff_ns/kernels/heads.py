@@ -1,7 +1,8 @@
-"""The CLIP head's per-sample norms from the Gram matrix of its last layer: Triton and reference.
+"""The CLIP head's export render kernels, Triton and torch reference (``VQFFLanguageField.clip_composite``).
 
-For a linear last layer ``o = W h + c``, ``|o|^2 = h . (G h + g) + |c|^2`` with ``G = W^T W`` and ``g = 2 W^T c``
-(``VQFFLanguageField.clip_composite``). :func:`gram_quadratic_form` gives ``h . (G h + g)`` for every row of ``h``.
+For a linear last layer ``o = W h + c``, ``|o|^2 = h . (G h + g) + |c|^2`` with ``G = W^T W`` and ``g = 2 W^T c``.
+:func:`gram_quadratic_form` gives ``h . (G h + g)`` for every row of ``h``; :func:`composite_tail` runs the last
+hidden layer, those norms and each ray's weighted sum of the unit outputs' inputs in one pass.
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
-"""Triton kernel of the CLIP head's norms (imported only where Triton runs; see heads.py).
+"""Triton kernels of the CLIP head's export render (imported only where Triton runs; see heads.py).
 
-One program takes ``block_rows`` rows of the last hidden activations ``h`` and returns ``h . (G h + g)`` per row,
-accumulated in float32 on the tensor cores, without writing ``G h`` out (what the torch expression costs: the
-product's write, and two more passes over it).
+``gram_quadratic_form_kernel``: per block of rows of the last hidden activations ``h``, ``h . (G h + g)``,
+accumulated in float32 on the tensor cores, without writing ``G h`` out. ``composite_tail_kernel``: per block of whole
+rays, the last hidden layer, those norms and each ray's weighted sum, with ``h`` kept in registers.
 """
 
 import triton.language as tl
