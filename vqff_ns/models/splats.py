@@ -13,7 +13,6 @@ from torch import Tensor
 from torch.nn import Parameter
 
 from vqff_ns.render.cameras import world_to_camera
-from vqff_ns.render.rasterize import rasterize
 
 
 @contextlib.contextmanager
@@ -90,6 +89,8 @@ def rasterize_splats(
     splatfacto does: the view's crop applied to the Gaussians and to ``colors`` / ``features`` (per Gaussian), the
     rasterization info kept in ``model.info`` and, in training, the densification strategy's pre-backward step.
     Returns (render, alpha)."""
+    from vqff_ns.render.rasterize import rasterize  # not at import: the methods' entry points stay cheap
+
     viewmats, Ks, W, H, crop_ids = view
 
     def crop(x: Tensor) -> Tensor:
