@@ -12,6 +12,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
+from world_geometry import solid_distance
 
 from vqff_ns import VQFeatureField
 from vqff_ns.data.ply import read_ply
@@ -47,18 +48,6 @@ def world(tmp_path_factory):
         == 0
     )
     return scene, folder, out
-
-
-def _solid_distance(obj, p):
-    """Distance of points p [N, 3] from the object's solid (0 inside), from its catalogue shape."""
-    s = obj.spec.size
-    if obj.spec.shape == "sphere":
-        return np.maximum(0.0, np.linalg.norm(p - [obj.x, obj.y, s[0]], axis=1) - s[0])
-    if obj.spec.shape == "box":
-        q = np.abs(p - [obj.x, obj.y, s[2]]) - np.asarray(s)
-        return np.linalg.norm(np.maximum(q, 0.0), axis=1)
-    radial = np.maximum(0.0, np.hypot(p[:, 0] - obj.x, p[:, 1] - obj.y) - s[0])
-    return np.hypot(radial, np.maximum(0.0, np.maximum(-p[:, 2], p[:, 2] - s[1])))
 
 
 def _seen_surface(scene, name):
@@ -191,7 +180,7 @@ def test_thresholded_points_lie_in_the_object_and_cover_what_the_cameras_saw(wor
     )
     kept = points.kept.astype(np.float64)
     voxel = points.voxel_size
-    precision = (_solid_distance(obj, kept) <= 0.5 * voxel).mean()
+    precision = (solid_distance(obj, kept) <= 0.5 * voxel).mean()
     surface = _seen_surface(scene, name)
     recall = (cKDTree(kept).query(surface)[0] <= 1.5 * voxel).mean()
     centre = np.array([obj.x, obj.y, obj.spec.height / 2])

@@ -15,6 +15,7 @@ import types
 import numpy as np
 import pytest
 import torch
+from world_geometry import solid_distance
 
 from vqff_ns import VQFeatureField
 from vqff_ns.scripts.vqff import parse_args, run
@@ -108,18 +109,6 @@ def _cat(scene):
     )
 
 
-def _solid_distance(obj, p):
-    """Distance of points p [N, 3] from the object's solid (0 inside), from its catalogue shape."""
-    s = obj.spec.size
-    if obj.spec.shape == "sphere":
-        return np.maximum(0.0, np.linalg.norm(p - [obj.x, obj.y, s[0]], axis=1) - s[0])
-    if obj.spec.shape == "box":
-        q = np.abs(p - [obj.x, obj.y, s[2]]) - np.asarray(s)
-        return np.linalg.norm(np.maximum(q, 0.0), axis=1)
-    radial = np.maximum(0.0, np.hypot(p[:, 0] - obj.x, p[:, 1] - obj.y) - s[0])
-    return np.hypot(radial, np.maximum(0.0, np.maximum(-p[:, 2], p[:, 2] - s[1])))
-
-
 def test_show_3d_points_draws_the_prompted_object_in_the_viewers_frame_and_unchecking_removes_it(room):
     scene, spec, path, _ = room
     prompt, viser_scene = _prompt(scene, spec, vqff_path=path)
@@ -138,7 +127,7 @@ def test_show_3d_points_draws_the_prompted_object_in_the_viewers_frame_and_unche
     world = ((cloud.points.astype(np.float64) / SCALE_RATIO / SCALE) - SHIFT) @ _rotation(ANGLE)
     obj = _cat(scene)
     voxel = cloud.point_size / SCALE_RATIO / SCALE
-    inside = (_solid_distance(obj, world) <= 0.5 * voxel).mean()
+    inside = (solid_distance(obj, world) <= 0.5 * voxel).mean()
     print(f"{len(world)} points, {inside:.3f} inside the cat's solid, voxel {voxel:.4f}")
     assert len(world) >= 30 and inside >= 0.95, (len(world), inside)
     centre = np.array([obj.x, obj.y, obj.spec.height / 2])
@@ -154,7 +143,7 @@ def test_show_3d_points_draws_the_prompted_object_in_the_viewers_frame_and_unche
     _set(prompt.text_box, "rocket")
     assert viser_scene.calls == 3 and POINT_CLOUD_NAME in viser_scene.nodes
     rocket = viser_scene.nodes[POINT_CLOUD_NAME].points.astype(np.float64) / SCALE_RATIO / SCALE - SHIFT
-    assert np.median(_solid_distance(obj, rocket @ _rotation(ANGLE))) > 2 * voxel  # not on the cat
+    assert np.median(solid_distance(obj, rocket @ _rotation(ANGLE))) > 2 * voxel  # not on the cat
     _set(prompt.text_box, "chair")
     assert viser_scene.calls == 3 and viser_scene.nodes == {} and points.status.value.startswith("0 points")
     # Unchecking removes the cloud, and a prompt then draws nothing.
