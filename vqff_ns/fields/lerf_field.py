@@ -26,8 +26,8 @@ from nerfstudio.field_components.spatial_distortions import SpatialDistortion
 from torch import Tensor, nn
 
 from vqff_ns.fields.hash_encoding import KernelHashEncoding, use_kernel_hash_encodings
-from vqff_ns.kernels.heads import composite_tail, gram_quadratic_form
-from vqff_ns.kernels.launch import KernelBackend, use_triton
+from vqff_ns.kernels.heads import composite_tail
+from vqff_ns.kernels.launch import KernelBackend
 
 Implementation = Literal["auto", "tcnn", "torch"]
 
@@ -184,7 +184,7 @@ class VQFFLanguageField(nn.Module):
         1.5 kB of activations per row in float16). With Triton (``kernel_backend``; auto: on CUDA) the last hidden
         layer, the norms' quadratic form and the weighted sum run as one kernel that keeps the last activations in
         registers (:func:`vqff_ns.kernels.heads.composite_tail`, float32 sums); the torch route writes them and
-        reads them twice (:func:`vqff_ns.kernels.heads.gram_quadratic_form`, a half-precision ``bmm``). Heads that do not expose their layers
+        reads them twice (the Gram norms, a half-precision ``bmm``). Heads that do not expose their layers
         (tiny-cuda-nn) composite :meth:`clip` per scale instead.
 
         Returns:
@@ -215,10 +215,9 @@ class VQFFLanguageField(nn.Module):
         gram = (out_weight.T @ out_weight).to(compute_dtype)  # [H, H], symmetric
         gram_bias = (2.0 * out_weight.T @ out_bias).to(compute_dtype)
         bias_sq = out_bias.square().sum()  # a tensor: no host sync
-        # On CUDA the Gram kernel takes 16-bit activations: float32 heads (no autocast) take the torch expression.
+        # On CUDA the composite kernel takes 16-bit activations: float32 heads (no autocast) take the torch route.
         half = compute_dtype in (torch.float16, torch.bfloat16)
-        norms_backend = kernel_backend if half or not features.is_cuda else "torch"
-        fused_tail = use_triton(norms_backend, features.device)
+        tail_backend = kernel_backend if half or not features.is_cuda else "torch"
         rendered = features.new_empty(scales.shape[0], num_rays, self.clip_dim, dtype=torch.float32)
         group = max(1, max_rows_per_pass // max(flat.shape[0], 1))
         for m0 in range(0, scales.shape[0], group):
@@ -227,22 +226,11 @@ class VQFFLanguageField(nn.Module):
             for i in range(m1 - m0):  # the per-sample part of the first layer, with each scale's bias and the ReLU
                 _linear_relu(flat, first_weight, first_bias[m0 + i], out=x[i])
             x = x.view(-1, width)
-            if fused_tail:  # the last hidden layer, the norms and the weighted sum in one kernel
-                for weight, bias in hidden_weights[:-1]:
-                    x = _linear_relu(x, weight.T, bias)
-                last_hidden = (hidden_weights[-1][0].T, hidden_weights[-1][1]) if hidden_weights else None
-                summed, totals = composite_tail(x, weights, gram, gram_bias, bias_sq, last_hidden, norms_backend)
-            else:
-                for weight, bias in hidden_weights:
-                    x = _linear_relu(x, weight.T, bias)
-                squared = gram_quadratic_form(x, gram, gram_bias, norms_backend) + bias_sq
-                norms = squared.clamp_min(1e-24).sqrt().view(m1 - m0, num_rays, num_samples)
-                a = weights[None].float() / norms  # [Mg, R, K]
-                a = a / a.amax(dim=-1, keepdim=True).clamp_min(1e-30)
-                summed = torch.bmm(a.view(-1, 1, num_samples).to(compute_dtype), x.view(-1, num_samples, width)).view(
-                    -1, width
-                )  # [Mg R, H]
-                totals = a.sum(dim=-1).view(-1)
+            for weight, bias in hidden_weights[:-1]:
+                x = _linear_relu(x, weight.T, bias)
+            # The last hidden layer, the norms and the weighted sum: one Triton kernel, or the torch route.
+            last_hidden = (hidden_weights[-1][0].T, hidden_weights[-1][1]) if hidden_weights else None
+            summed, totals = composite_tail(x, weights, gram, gram_bias, bias_sq, last_hidden, tail_backend)
             out = torch.addmm(out_bias[None] * totals.view(-1, 1), summed.float(), out_weight.T)
             rendered[m0:m1] = _normalized(out).view(m1 - m0, num_rays, self.clip_dim)
         return rendered

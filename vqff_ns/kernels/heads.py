@@ -81,7 +81,9 @@ def composite_tail_reference(
     bias_sq: float | Tensor,
     hidden: tuple[Tensor, Tensor] | None = None,
 ) -> tuple[Float[Tensor, "G H"], Float[Tensor, " G"]]:
-    """:func:`composite_tail` in torch (float32 sums over the activations in ``x``'s dtype)."""
+    """:func:`composite_tail` in torch: the last hidden layer as one matmul with its bias and ReLU in the epilogue,
+    the norms by :func:`gram_quadratic_form_reference`, the weighted sums as a ``bmm`` in ``x``'s dtype (the rescaled
+    weights cast to it), returned as float32."""
     num_rays, samples = weights.shape
     if hidden is not None:
         x = torch._addmm_activation(hidden[1], x, hidden[0])
@@ -90,8 +92,8 @@ def composite_tail_reference(
     norms = squared.clamp_min(1e-24).sqrt().view(groups, num_rays, samples)
     a = weights[None].float() / norms
     a = (a / a.amax(dim=-1, keepdim=True).clamp_min(1e-30)).view(-1, samples)
-    sums = torch.einsum("gk,gkh->gh", a, x.view(-1, samples, x.shape[1]).float())
-    return sums, a.sum(dim=-1)
+    sums = torch.bmm(a.view(-1, 1, samples).to(x.dtype), x.view(-1, samples, x.shape[1])).view(-1, x.shape[1])
+    return sums.float(), a.sum(dim=-1)
 
 
 def composite_tail(
@@ -174,12 +176,11 @@ def composite_tail(
                 block_rays=max(16, 1 << (rays_per_block - 1).bit_length()), block_rows=block_rows,
                 block_k=min(64, width), has_hidden=hidden is not None, **extra, **launch_options(x.device, exact=False),
             )  # fmt: skip
+            return sums, totals
         except Exception as error:  # too large for this GPU's shared memory: the next configuration
             if type(error).__name__ != "OutOfResources" or index == len(candidates) - 1:
                 raise
-            continue
-        return sums, totals
-    raise InputError("composite_tail got an empty list of launch configurations")
+    raise AssertionError("unreachable: candidates is never empty and its last error is re-raised")
 
 
 COMPOSITE_BLOCKS: tuple[tuple[int, int, int], ...] = ((128, 8, 2), (64, 4, 2))
