@@ -98,14 +98,33 @@ def test_use_kernel_hash_encodings_turns_nerfacto_grids_in_place():
         use_kernel_hash_encodings(field, "cuda")
 
 
-def test_reference_path_where_the_kernel_does_not_apply():
-    """Positions that need a gradient (nerfacto's predicted normals) and deterministic mode take the reference:
-    gradients flow to the positions, and the table gradient is the same every run."""
-    enc = grid(*GRIDS[2])
-    x = points(50).requires_grad_()
+@pytest.mark.parametrize("spec", GRIDS, ids=lambda s: f"L{s[0]}F{s[4]}T{s[3]}")
+def test_position_gradient_equals_autograd_through_nerfstudio(spec):
+    """Positions that need a gradient (nerfacto's density field always asks, for its normals) get autograd's
+    gradient through nerfstudio's torch encoding (cell corners and faces included), with the table's in the same
+    backward; a table without a gradient gets none."""
+    enc = grid(*spec)
+    upstream = torch.randn(700, spec[0] * spec[4], generator=torch.Generator().manual_seed(4))
+    x_ref, x = points().requires_grad_(), points().requires_grad_()
+    (enc(x_ref) * upstream).sum().backward()
+    table_expected, enc.hash_table.grad = enc.hash_table.grad.clone(), None
     out = hash_grid_encode(x, enc.hash_table, enc.scalings, enc.hash_table_size, backend="triton")
-    out.sum().backward()
-    assert x.grad is not None and torch.isfinite(x.grad).all()
+    (out * upstream).sum().backward()
+    torch.testing.assert_close(x.grad, x_ref.grad, rtol=1e-4, atol=1e-4 * spec[2])
+    torch.testing.assert_close(enc.hash_table.grad, table_expected, rtol=1e-5, atol=1e-5)
+    frozen = enc.hash_table.detach()
+    x.grad = None
+    (hash_grid_encode(x, frozen, enc.scalings, enc.hash_table_size, backend="triton") * upstream).sum().backward()
+    torch.testing.assert_close(x.grad, x_ref.grad, rtol=1e-4, atol=1e-4 * spec[2])
+    y = points(20).requires_grad_()
+    with pytest.raises(InputError, match="no second derivative .* use the torch kernel backend"):
+        torch.autograd.grad(hash_grid_encode(y, enc.hash_table, enc.scalings, enc.hash_table_size, "triton").sum(), y,
+                            create_graph=True)  # fmt: skip
+
+
+def test_deterministic_mode_takes_the_reference():
+    """Under deterministic algorithms the op takes the reference: the table gradient is the same every run."""
+    enc = grid(*GRIDS[2])
     torch.use_deterministic_algorithms(True)
     try:
         y = points(50)
@@ -154,11 +173,11 @@ def test_a_training_step_moves_the_same_parameters_the_same_way():
 @pytest.mark.gpu
 @pytest.mark.parametrize("spec", GRIDS[:2], ids=lambda s: f"L{s[0]}F{s[4]}T{s[3]}")
 def test_compiled_kernels_match_the_reference_on_cuda(spec):
-    """The same kernels compiled for the GPU (what the CPU tests interpret), forward and table gradient."""
+    """The same kernels compiled for the GPU (what the CPU tests interpret), forward, table and position gradients."""
     enc = grid(*spec).cuda()
-    x = points(20_000).cuda()
+    x_ref, x = points(20_000).cuda().requires_grad_(), points(20_000).cuda().requires_grad_()
     upstream = torch.randn(len(x), spec[0] * spec[4], device="cuda")
-    expected = enc(x)
+    expected = enc(x_ref)
     (expected * upstream).sum().backward()
     grad_expected, enc.hash_table.grad = enc.hash_table.grad.clone(), None
     scalings = enc.scalings.cuda()
@@ -166,6 +185,7 @@ def test_compiled_kernels_match_the_reference_on_cuda(spec):
     assert torch.equal(got, expected)  # no fused multiply-adds: torch's roundings, bit for bit
     (got * upstream).sum().backward()
     torch.testing.assert_close(enc.hash_table.grad, grad_expected, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(x.grad, x_ref.grad, rtol=1e-4, atol=1e-4 * spec[2])
 
 
 @pytest.mark.parametrize("width", [16, 64, 256])

@@ -6,7 +6,8 @@ nerfstudio's ``HashEncoding.pytorch_fwd`` (same hash, corner order and interpola
 is that computation in plain torch) up to float rounding, so runs trained with either load and render the same.
 
 The Triton backward adds each point's ``weight * grad`` into the table with float atomics, whose order is not
-fixed: gradients differ between runs in the last bits. Under ``torch.use_deterministic_algorithms(True)`` the op
+fixed: gradients differ between runs in the last bits. The positions' gradient (nerfacto's density field makes its
+sample positions require one, for normals) comes from the same kernel, per level, summed in a fixed order. Under ``torch.use_deterministic_algorithms(True)`` the op
 takes the reference path instead.
 """
 
@@ -67,27 +68,36 @@ class _HashGridEncode(torch.autograd.Function):
                 positions, table, scalings, out, num_points, table_size - 1, table_size,
                 num_levels=num_levels, features=features, block=block, **launch_options(positions.device),
             )  # fmt: skip
-        ctx.save_for_backward(positions, scalings)
-        ctx.table_shape, ctx.table_size = table.shape, table_size
+        ctx.save_for_backward(positions, scalings, table)
+        ctx.table_size = table_size
         return out
 
     @staticmethod
     def backward(ctx, grad_out: Tensor):
         from vqff_ns.kernels import hashgrid_triton
 
-        positions, scalings = ctx.saved_tensors
-        num_points, num_levels = positions.shape[0], scalings.shape[0]
-        features = ctx.table_shape[1]
-        grad_table = torch.zeros(ctx.table_shape, dtype=grad_out.dtype, device=grad_out.device)
-        if num_points:
+        if torch.is_grad_enabled():  # a backward with create_graph=True: the kernel's gradients are not differentiable
+            raise InputError(
+                "the Triton hash grid has no second derivative (a gradient taken with create_graph=True); use the "
+                "torch kernel backend (kernel_backend='torch') for losses on its gradients"
+            )
+
+        positions, scalings, table = ctx.saved_tensors
+        num_points, num_levels, features = positions.shape[0], scalings.shape[0], table.shape[1]
+        table_grad, position_grad = ctx.needs_input_grad[1], ctx.needs_input_grad[0]
+        grad_table = torch.zeros_like(table) if table_grad else None
+        grad_levels = positions.new_empty(num_levels, num_points, 3) if position_grad else None
+        if num_points and (table_grad or position_grad):
             kernel = compiled(hashgrid_triton.hash_grid_backward_kernel, positions.device)
             block = _block(positions.device)
             kernel[(-(-num_points // block), num_levels)](
-                positions, grad_out.contiguous(), scalings, grad_table, num_points, ctx.table_size - 1,
-                ctx.table_size, num_levels=num_levels, features=features, block=block,
-                **launch_options(positions.device),
+                positions, grad_out.contiguous(), scalings, grad_table if table_grad else table, table,
+                grad_levels if position_grad else positions, num_points, ctx.table_size - 1, ctx.table_size,
+                num_levels=num_levels, features=features, block=block, table_grad=table_grad,
+                position_grad=position_grad, **launch_options(positions.device),
             )  # fmt: skip
-        return None, grad_table, None, None
+        grad_positions = grad_levels.sum(dim=0) if position_grad else None
+        return grad_positions, grad_table, None, None
 
 
 def hash_grid_encode(
@@ -108,8 +118,8 @@ def hash_grid_encode(
             torch (:func:`hash_grid_reference`).
 
     Returns:
-        [N, L * F] features, level-major as nerfstudio's; differentiable in ``table`` (Triton) or in both inputs
-        (reference, also taken when ``positions`` needs a gradient or deterministic algorithms are on).
+        [N, L * F] features, level-major as nerfstudio's; differentiable in ``table`` and ``positions`` (Triton:
+        once, a second derivative raises InputError; the reference, taken when deterministic algorithms are on: any order).
     """
     if positions.ndim != 2 or positions.shape[-1] != 3:
         raise InputError(f"positions must be [N, 3], got {list(positions.shape)}")
@@ -121,11 +131,7 @@ def hash_grid_encode(
         )
     if table_size < 1 or table_size & (table_size - 1):
         raise InputError(f"table_size must be a power of two, got {table_size}")
-    if (
-        not use_triton(backend, positions.device)
-        or positions.requires_grad
-        or torch.are_deterministic_algorithms_enabled()
-    ):
+    if not use_triton(backend, positions.device) or torch.are_deterministic_algorithms_enabled():
         return hash_grid_reference(positions, table, scalings, table_size)
     features = table.shape[1]
     if features & (features - 1) or positions.dtype != torch.float32 or table.dtype != torch.float32:

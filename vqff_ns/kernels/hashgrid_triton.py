@@ -2,7 +2,8 @@
 
 One program encodes ``block`` points at one level: the 8 corners' hashes (Instant-NGP's primes, nerfstudio's
 corner order), their ``features``-wide table rows gathered and interpolated trilinearly in nerfstudio's order of
-operations; the backward scatters ``weight * grad`` of each corner into the table with atomic adds.
+operations; the backward scatters ``weight * grad`` of each corner into the table with atomic adds and, where the
+positions need it (nerfacto's density field always asks), gives each level's gradient in the positions.
 
 nerfstudio hashes int32 coordinates in int64 and takes the result modulo the power-of-two table size, i.e. its low
 bits; the same int64 products keep them (negative coordinates too: two's complement). Corners are named as in
@@ -10,6 +11,7 @@ bits; the same int64 products keep them (negative coordinates too: two's complem
 """
 
 import triton.language as tl
+from triton.language.standard import _sum_combine
 
 
 def hash_grid_forward_kernel(
@@ -65,12 +67,16 @@ def hash_grid_backward_kernel(
     grad_out_ptr,
     scalings_ptr,
     grad_table_ptr,
+    table_ptr,
+    grad_x_ptr,
     num_points,
     table_mask,
     table_size,
     num_levels: tl.constexpr,
     features: tl.constexpr,
     block: tl.constexpr,
+    table_grad: tl.constexpr,
+    position_grad: tl.constexpr,
 ):
     level = tl.program_id(1)
     points = tl.program_id(0).to(tl.int64) * block + tl.arange(0, block)
@@ -90,15 +96,43 @@ def hash_grid_backward_kernel(
     hzc = tl.ceil(z).to(tl.int32).to(tl.int64) * 805459861
     hzf = zf.to(tl.int32).to(tl.int64) * 805459861
     grad = tl.load(grad_out_ptr + points[:, None] * (num_levels * features) + level * features + cols, mask=rows)
-    g_zc, g_zf = grad * oz, grad * (1 - oz)
-    g03, g12 = g_zc * oy, g_zc * (1 - oy)
-    g47, g56 = g_zf * oy, g_zf * (1 - oy)
-    base = grad_table_ptr + level.to(tl.int64) * table_size * features + cols
-    tl.atomic_add(base + ((hxc ^ hyc ^ hzc) & table_mask)[:, None] * features, g03 * ox, mask=rows)
-    tl.atomic_add(base + ((hxf ^ hyc ^ hzc) & table_mask)[:, None] * features, g03 * (1 - ox), mask=rows)
-    tl.atomic_add(base + ((hxc ^ hyf ^ hzc) & table_mask)[:, None] * features, g12 * ox, mask=rows)
-    tl.atomic_add(base + ((hxf ^ hyf ^ hzc) & table_mask)[:, None] * features, g12 * (1 - ox), mask=rows)
-    tl.atomic_add(base + ((hxc ^ hyf ^ hzf) & table_mask)[:, None] * features, g56 * ox, mask=rows)
-    tl.atomic_add(base + ((hxf ^ hyf ^ hzf) & table_mask)[:, None] * features, g56 * (1 - ox), mask=rows)
-    tl.atomic_add(base + ((hxc ^ hyc ^ hzf) & table_mask)[:, None] * features, g47 * ox, mask=rows)
-    tl.atomic_add(base + ((hxf ^ hyc ^ hzf) & table_mask)[:, None] * features, g47 * (1 - ox), mask=rows)
+    i0 = ((hxc ^ hyc ^ hzc) & table_mask)[:, None] * features
+    i3 = ((hxf ^ hyc ^ hzc) & table_mask)[:, None] * features
+    i1 = ((hxc ^ hyf ^ hzc) & table_mask)[:, None] * features
+    i2 = ((hxf ^ hyf ^ hzc) & table_mask)[:, None] * features
+    i5 = ((hxc ^ hyf ^ hzf) & table_mask)[:, None] * features
+    i6 = ((hxf ^ hyf ^ hzf) & table_mask)[:, None] * features
+    i4 = ((hxc ^ hyc ^ hzf) & table_mask)[:, None] * features
+    i7 = ((hxf ^ hyc ^ hzf) & table_mask)[:, None] * features
+    level_rows = level.to(tl.int64) * table_size * features + cols
+    if table_grad:
+        g_zc, g_zf = grad * oz, grad * (1 - oz)
+        g03, g12 = g_zc * oy, g_zc * (1 - oy)
+        g47, g56 = g_zf * oy, g_zf * (1 - oy)
+        base = grad_table_ptr + level_rows
+        tl.atomic_add(base + i0, g03 * ox, mask=rows)
+        tl.atomic_add(base + i3, g03 * (1 - ox), mask=rows)
+        tl.atomic_add(base + i1, g12 * ox, mask=rows)
+        tl.atomic_add(base + i2, g12 * (1 - ox), mask=rows)
+        tl.atomic_add(base + i5, g56 * ox, mask=rows)
+        tl.atomic_add(base + i6, g56 * (1 - ox), mask=rows)
+        tl.atomic_add(base + i4, g47 * ox, mask=rows)
+        tl.atomic_add(base + i7, g47 * (1 - ox), mask=rows)
+    if position_grad:
+        # d value / d offset along each axis (offset = x * scaling - floor: d/dx = scaling), summed over features
+        # against the upstream gradient (tl.reduce: what tl.sum is; it runs in the interpreter too); one row per
+        # level in grad_x [L, N, 3], summed over levels by the caller.
+        base = table_ptr + level_rows
+        f0, f3 = tl.load(base + i0, mask=rows), tl.load(base + i3, mask=rows)
+        f1, f2 = tl.load(base + i1, mask=rows), tl.load(base + i2, mask=rows)
+        f5, f6 = tl.load(base + i5, mask=rows), tl.load(base + i6, mask=rows)
+        f4, f7 = tl.load(base + i4, mask=rows), tl.load(base + i7, mask=rows)
+        f03, f12 = f0 * ox + f3 * (1 - ox), f1 * ox + f2 * (1 - ox)
+        f47, f56 = f4 * ox + f7 * (1 - ox), f5 * ox + f6 * (1 - ox)
+        d_x = oz * (oy * (f0 - f3) + (1 - oy) * (f1 - f2)) + (1 - oz) * (oy * (f4 - f7) + (1 - oy) * (f5 - f6))
+        d_y = oz * (f03 - f12) + (1 - oz) * (f47 - f56)
+        d_z = (f03 * oy + f12 * (1 - oy)) - (f47 * oy + f56 * (1 - oy))
+        out = grad_x_ptr + (level.to(tl.int64) * num_points + points) * 3
+        tl.store(out + 0, tl.reduce(grad * d_x, 1, _sum_combine) * scaling, mask=valid)
+        tl.store(out + 1, tl.reduce(grad * d_y, 1, _sum_combine) * scaling, mask=valid)
+        tl.store(out + 2, tl.reduce(grad * d_z, 1, _sum_combine) * scaling, mask=valid)
