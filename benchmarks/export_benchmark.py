@@ -19,7 +19,9 @@ it, else a random unit vector); the negatives are the scene's other embeddings o
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import functools
 import itertools
 import json
 import sys
@@ -153,6 +155,27 @@ def compare_exports(path_a: Path, path_b: Path, data_dir: Path, device: torch.de
     }
 
 
+@contextlib.contextmanager
+def timed_calls(owner: type, name: str):
+    """Times every call of ``owner.name`` inside the block (benchmark instrumentation, restored after): yields the
+    list the durations (seconds) are appended to."""
+    original, durations = getattr(owner, name), []
+
+    @functools.wraps(original)
+    def timed(*args, **kwargs):
+        t = time.perf_counter()
+        try:
+            return original(*args, **kwargs)
+        finally:
+            durations.append(time.perf_counter() - t)
+
+    setattr(owner, name, timed)
+    try:
+        yield durations
+    finally:
+        setattr(owner, name, original)
+
+
 def bench_run(
     load_config: Path,
     args,
@@ -166,6 +189,7 @@ def bench_run(
     vqff-lerf's ``feature_render_path`` (None: the run's); ``preset`` is the quantizer preset (``--preset``);
     ``overlap``: ``ExportConfig.overlap_superpixels``."""
     from vqff_ns.export.exporter import ExportConfig, FieldFrameSource, export_pipeline
+    from vqff_ns.quantize.shards import VQFFWriter
     from vqff_ns.quantize.stages import QUANTIZER_PRESETS
     from vqff_ns.query.masks import QueryEngine, masks_for_frames
     from vqff_ns.runs import load_run
@@ -194,7 +218,8 @@ def bench_run(
         quantizer=quantizer,
         overlap_superpixels=overlap,
     )
-    vqff, stats = export_pipeline(pipeline, config, progress=not args.quiet)
+    with timed_calls(VQFFWriter, "finalize") as assemble_s:  # the file's assembly from the shards, after the batches
+        vqff, stats = export_pipeline(pipeline, config, progress=not args.quiet)
     frames = stats.frames
     source = FieldFrameSource(pipeline, config)  # the export's views and feature sets, for the query comparison
     report: dict = {
@@ -214,6 +239,9 @@ def bench_run(
         "overlap_superpixels": overlap,
         "export_s_per_frame": stats.total_s / frames,
         "stage_s_per_frame": {k: v / frames for k, v in stats.stages.items()},
+        "assemble_s_per_frame": sum(assemble_s) / frames,
+        # What no stage and not the assembly counts (the source's own time besides its render, waits, the setup).
+        "unattributed_s_per_frame": (stats.total_s - sum(stats.stages.values()) - sum(assemble_s)) / frames,
         "peak_gpu_mb": None if stats.peak_gpu_bytes is None else stats.peak_gpu_bytes / 2**20,
         "file_mb": output.stat().st_size / 2**20,
         "output": str(output),

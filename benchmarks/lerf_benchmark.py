@@ -20,11 +20,14 @@ teacher is the scene's ground truth, DINO (when on) a random-init ViT.
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import platform
 import statistics
 import sys
 import time
+import traceback
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -270,6 +273,54 @@ class ProfileWindow:
         }
 
 
+class SyncWindow:
+    """Wraps ``trainer.train_iteration`` to run ``steps`` iterations, from the ``start``-th call on, under torch's
+    CUDA sync debug mode; :meth:`report` counts the host-device synchronizations per iteration by the Python stack
+    that made them (issue 25: training is host-bound, and every sync drains the launch queue). Warnings raised in the
+    backward pass's threads reach Python at ``.backward()``: those are counted under that call."""
+
+    def __init__(self, trainer, start: int, steps: int) -> None:
+        self.start, self.steps, self.calls = start, steps, 0
+        self.stacks: collections.Counter = collections.Counter()
+        inner = trainer.train_iteration
+
+        def watched(step: int):
+            self.calls += 1
+            if not self.start <= self.calls < self.start + self.steps:
+                return inner(step)
+            with warnings.catch_warnings():
+                warnings.simplefilter("always")
+                warnings.showwarning = self._record
+                torch.cuda.set_sync_debug_mode("warn")
+                try:
+                    return inner(step)
+                finally:
+                    torch.cuda.set_sync_debug_mode("default")
+
+        trainer.train_iteration = watched
+
+    def _record(self, message, category, filename, lineno, file=None, line=None) -> None:
+        if "synchronizing" not in str(message):
+            return
+        frames = [
+            f"{Path(f.filename).name}:{f.lineno} {f.name}"
+            for f in traceback.extract_stack()[:-1]
+            if ("nerfstudio" in f.filename or "vqff_ns" in f.filename) and "lerf_benchmark" not in f.filename
+        ]
+        self.stacks[" < ".join(reversed(frames[-4:]))] += 1
+
+    def report(self) -> dict:
+        if self.calls < self.start + self.steps - 1:
+            return {"error": "training stopped before the sync window ended"}
+        return {
+            "iterations": self.steps,
+            "syncs_per_iteration": sum(self.stacks.values()) / self.steps,
+            "by_stack": [
+                {"per_iteration": count / self.steps, "stack": stack} for stack, count in self.stacks.most_common(20)
+            ],
+        }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--preset", choices=sorted(PRESETS), default="tiny")
@@ -294,6 +345,9 @@ def main() -> None:
     )
     parser.add_argument("--profile-steps", type=int, default=0, help="profile this many iterations (after 30)")
     parser.add_argument("--profile-table", type=Path, default=None, help="write the profiler's tables here")
+    parser.add_argument(
+        "--sync-steps", type=int, default=0, help="count host-device syncs by stack over this many iterations (CUDA)"
+    )
     args = parser.parse_args()
     preset = PRESETS[args.preset]
     device = args.device
@@ -310,6 +364,7 @@ def main() -> None:
     setup_s = time.perf_counter() - t
     config.save_config()  # config.yml next to the checkpoint: the run loads with eval_setup (ns-vqff export)
     window = ProfileWindow(trainer, 30, args.profile_steps) if args.profile_steps > 0 else None
+    syncs = SyncWindow(trainer, 15, args.sync_steps) if args.sync_steps > 0 and device.startswith("cuda") else None
     timer = IterationTimer(trainer, device, args.time_budget_s)
     if device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
@@ -346,6 +401,7 @@ def main() -> None:
             "peak_gpu_mb": peak_train_mb,
         },
         **({"profile": window.report(args.profile_table)} if window is not None else {}),
+        **({"syncs": syncs.report()} if syncs is not None else {}),
         "fidelity_held_out": held_out_fidelity(
             model, datamanager, scene_dir, preset["scene"].get("feature_downscale", 1)
         ),
