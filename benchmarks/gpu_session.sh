@@ -72,6 +72,7 @@ speed)
             --iterations "${SPEED_ITERS:-500}" --time-budget-s "${LERF_BUDGET_S:-80}" --kernel-backend $backend \
             --scene-dir /tmp/lerf_scene --work-dir /tmp/lerf_runs_$backend --output "$OUT/lerf_train_$backend.json" \
             --profile-steps "${TRAIN_PROFILE_STEPS:-0}" --profile-table "$OUT/train_profile_$backend.txt" \
+            --sync-steps "${TRAIN_SYNC_STEPS:-0}" \
             2>"$OUT/lerf_train_$backend.log" | grep -E "iterations/s|held-out cosine" ; echo "  ($backend)"
     done
     cfg=$(find /tmp/lerf_runs_triton/gpu -name config.yml | sort | tail -1)
