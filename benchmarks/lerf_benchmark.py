@@ -329,6 +329,9 @@ def main() -> None:
     parser.add_argument(
         "--time-budget-s", type=float, default=None, help="stop training (and save) after this many seconds"
     )
+    parser.add_argument(
+        "--seed", type=int, default=0, help="torch's seed before the trainer is built (initial weights)"
+    )
     parser.add_argument("--rays", type=int, default=None, help="rays per batch (default: the preset's)")
     parser.add_argument("--dino", action=argparse.BooleanOptionalAction, default=None, help="train the DINO head")
     parser.add_argument("--render-downscale", type=int, default=1, help="render timing at 1/N of the image size")
@@ -357,7 +360,7 @@ def main() -> None:
     scene_dir = write_scene(args.scene_dir / args.preset, preset["scene"])
     config = trainer_config(args, preset, scene_dir, args.work_dir / args.preset)
     config.set_timestamp()
-    torch.manual_seed(0)
+    torch.manual_seed(args.seed)
     t = time.perf_counter()
     trainer = Trainer(config)
     trainer.setup()
@@ -384,6 +387,7 @@ def main() -> None:
     steady = timer.durations[min(10, len(timer.durations) // 2) :]
     report = {
         "preset": args.preset,
+        "seed": args.seed,
         "device": torch.cuda.get_device_name() if device.startswith("cuda") else platform.processor() or "cpu",
         "torch": torch.__version__,
         "implementation": model.config.implementation,
