@@ -73,6 +73,29 @@ def test_pyramid_sample_is_bilinear_over_tiles_and_linear_over_scales():
     torch.testing.assert_close(vals[:, 0], torch.tensor([2.0, (0 + 1 + 3 + 4) / 4]))
 
 
+def test_pyramid_sample_groups_rays_of_every_level_in_any_order():
+    """Rays between different pairs of levels, interleaved (the sample groups them by level with one sort): each
+    equals its own two-level blend, computed ray by ray; an image index outside the pyramid is refused."""
+    grids = [TileGrid(4, 2, 2, rows=5, cols=6), TileGrid(8, 4, 4, rows=4, cols=5), TileGrid(12, 6, 6, rows=3, cols=4)]
+    gen = torch.Generator().manual_seed(0)
+    levels = [torch.randn(2, g.rows, g.cols, 3, generator=gen).half() for g in grids]
+    pyramid = CLIPPyramid(levels, [0.2, 0.4, 0.8], grids, (10, 12))
+    scales = torch.tensor([0.7, 0.25, 0.2, 0.8, 0.39, 0.5, 0.1, 0.41])
+    image_idx = torch.tensor([1, 0, 1, 0, 0, 1, 1, 0])
+    coords = torch.rand(8, 2, generator=gen) * torch.tensor([10.0, 12.0])
+    out = pyramid.sample(image_idx, coords, scales)
+    for i in range(8):
+        s = float(scales[i].clamp(0.2, 0.8))
+        lower = 0 if s < 0.4 else 1
+        weight = (s - [0.2, 0.4, 0.8][lower]) / ([0.2, 0.4, 0.8][lower + 1] - [0.2, 0.4, 0.8][lower])
+        below = pyramid.sample_level(lower, image_idx[i : i + 1], coords[i : i + 1])
+        above = pyramid.sample_level(lower + 1, image_idx[i : i + 1], coords[i : i + 1])
+        torch.testing.assert_close(out[i], (below + weight * (above - below))[0], rtol=1e-5, atol=1e-5)
+    source = CLIPPyramidSource(pyramid, {"type": "test", "dim": 3})
+    with pytest.raises(IndexError, match=r"image indices must be in \[0, 2\), got 0 to 2"):
+        source.sample(torch.tensor([0, 2]), coords[:2], scales[:2])
+
+
 def test_cache_hit_skips_encoding_and_keys_follow_content(tmp_path):
     rng = np.random.default_rng(1)
     images = [rng.integers(0, 256, size=(16, 20, 3), dtype=np.uint8) for _ in range(2)]

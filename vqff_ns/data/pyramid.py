@@ -204,6 +204,13 @@ class CLIPPyramid:
         self.levels = [level.to(device) for level in self.levels]
         return self
 
+    def _fractions_on(self, device: torch.device) -> Tensor:
+        # ``fractions`` stays on the CPU (read as floats); a copy per device spares a host copy per batch.
+        cached = getattr(self, "_device_fractions", None)
+        if cached is None or cached.device != device:
+            cached = self._device_fractions = self.fractions.to(device)
+        return cached
+
     @classmethod
     @torch.no_grad()
     def build(
@@ -279,14 +286,19 @@ class CLIPPyramid:
             )
         image_idx = image_idx.to(self.device)
         pixel_coords = pixel_coords.to(self.device)
-        lower, weight = scale_interpolation(self.fractions, scales.to(self.device))
+        lower, weight = scale_interpolation(self._fractions_on(self.device), scales.to(self.device))
         out = torch.zeros(len(image_idx), self.dim, device=self.device)
         if len(self.levels) == 1:
             return self.sample_level(0, image_idx, pixel_coords)
+        # The rays grouped by their lower level (a stable sort: ascending within a level), with one host sync for
+        # the group sizes instead of one per level.
+        order = torch.argsort(lower, stable=True)
+        counts = torch.bincount(lower, minlength=len(self.levels) - 1).tolist()
+        starts = np.cumsum([0, *counts])
         for level in range(len(self.levels) - 1):
-            rays = torch.nonzero(lower == level).squeeze(1)
-            if len(rays) == 0:
+            if counts[level] == 0:
                 continue
+            rays = order[starts[level] : starts[level + 1]]
             below = self.sample_level(level, image_idx[rays], pixel_coords[rays])
             above = self.sample_level(level + 1, image_idx[rays], pixel_coords[rays])
             out[rays] = torch.lerp(below, above, weight[rays, None])

@@ -112,8 +112,10 @@ def _check_rays(image_idx: Tensor, pixel_coords: Tensor, num_images: int) -> Non
         raise ValueError(f"pixel_coords must be [R, 2] (row, col), got {tuple(pixel_coords.shape)}")
     if image_idx.shape != pixel_coords.shape[:1]:
         raise ValueError(f"image_idx must be [R={pixel_coords.shape[0]}], got {tuple(image_idx.shape)}")
-    if len(image_idx) and (int(image_idx.min()) < 0 or int(image_idx.max()) >= num_images):
-        raise IndexError(f"image indices must be in [0, {num_images}), got up to {int(image_idx.max())}")
+    if len(image_idx):
+        low, high = torch.stack(image_idx.aminmax()).tolist()  # one host sync for both bounds
+        if low < 0 or high >= num_images:
+            raise IndexError(f"image indices must be in [0, {num_images}), got {low} to {high}")
 
 
 def _map_cells(pixel_coords: Tensor, image_sizes: Tensor, image_idx: Tensor, h: int, w: int) -> tuple[Tensor, Tensor]:
@@ -234,6 +236,7 @@ class PrecomputedFeatureSource(TeacherSource):
         self.features = features
         self.scales = torch.tensor([float(s) for s in scales], dtype=torch.float32)
         self.image_sizes = image_sizes.long()
+        self._on_device()
         self.info = TeacherInfo(int(features.shape[-1]), encoder_spec, "world", (float(scales[0]), float(scales[-1])))
 
     def sample(self, image_idx, pixel_coords, scales=None):
@@ -243,8 +246,8 @@ class PrecomputedFeatureSource(TeacherSource):
         image_idx, pixel_coords = image_idx.to(device).long(), pixel_coords.to(device)
         if scales is None:
             scales = torch.full((len(image_idx),), float(self.scales[0]), device=device)
-        rows, cols = _map_cells(pixel_coords, self.image_sizes, image_idx, h, w)
-        lower, weight = scale_interpolation(self.scales, scales.to(device))
+        rows, cols = _map_cells(pixel_coords, self._device_sizes, image_idx, h, w)
+        lower, weight = scale_interpolation(self._device_scales, scales.to(device))
         flat = self.features.view(n * m, h, w, d)
         below = sample_grid_bilinear(flat, image_idx * m + lower, rows, cols)
         if m == 1:
@@ -254,7 +257,13 @@ class PrecomputedFeatureSource(TeacherSource):
 
     def to(self, device):
         self.features = self.features.to(device)
+        self._on_device()
         return self
+
+    def _on_device(self) -> None:
+        # Copies beside the features of what every batch reads (the CPU originals are read as numbers).
+        self._device_sizes = self.image_sizes.to(self.features.device)
+        self._device_scales = self.scales.to(self.features.device)
 
     @property
     def device(self):
@@ -400,6 +409,7 @@ class DINOSource(TeacherSource):
             raise ValueError(f"DINO maps must be [N, h, w, D], got {tuple(maps.shape)}")
         self.maps = maps
         self.image_sizes = image_sizes.long()
+        self._device_sizes = self.image_sizes.to(maps.device)
         self.info = TeacherInfo(int(maps.shape[-1]), dict(encoder_spec), "none", None)
 
     def sample(self, image_idx, pixel_coords, scales=None):
@@ -407,11 +417,12 @@ class DINOSource(TeacherSource):
         _check_rays(image_idx, pixel_coords, n)
         device = self.maps.device
         image_idx, pixel_coords = image_idx.to(device).long(), pixel_coords.to(device)
-        rows, cols = _map_cells(pixel_coords, self.image_sizes, image_idx, h, w)
+        rows, cols = _map_cells(pixel_coords, self._device_sizes, image_idx, h, w)
         return sample_grid_bilinear(self.maps, image_idx, rows, cols)
 
     def to(self, device):
         self.maps = self.maps.to(device)
+        self._device_sizes = self.image_sizes.to(self.maps.device)
         return self
 
     @property
