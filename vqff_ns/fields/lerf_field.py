@@ -179,8 +179,10 @@ class VQFFLanguageField(nn.Module):
         - ``a`` is divided by its largest entry per ray and scale (the final normalization cancels it), so small
           weights cannot underflow in a half-precision composite.
 
-        The hidden layers run in ``compute_dtype`` (float16 on CUDA: tensor cores); norms, weights and the last
-        layer in float32. Scales are split into groups of at most ``max_rows_per_pass`` (sample, scale) rows (about
+        The hidden layers run in ``compute_dtype`` (float16 on CUDA: tensor cores); norms and weights in float32; the
+        last layer, once per ray and scale, in float16 with float32 accumulation when the heads are 16-bit (its input,
+        the per-ray sum divided by the ray's total, is a convex combination of 16-bit activations), else float32; the
+        final normalization in float32. Scales are split into groups of at most ``max_rows_per_pass`` (sample, scale) rows (about
         1.5 kB of activations per row in float16). With Triton (``kernel_backend``; auto: on CUDA) the last hidden
         layer, the norms' quadratic form and the weighted sum run as one kernel that keeps the last activations in
         registers (:func:`vqff_ns.kernels.heads.composite_tail`, float32 sums); the torch route writes them and
@@ -212,11 +214,15 @@ class VQFFLanguageField(nn.Module):
         )  # [M, H]
         hidden_weights = [(layer.weight.to(compute_dtype), layer.bias.to(compute_dtype)) for layer in hidden]
         out_weight, out_bias = last.weight.float(), last.bias.float()
+        half = compute_dtype in (torch.float16, torch.bfloat16)
+        # The last layer per ray and scale: float16 tensor cores for 16-bit heads (a fifth of the composite's time
+        # in float32 on an H100), float32 otherwise.
+        out_dtype = torch.float16 if half else torch.float32
+        out_weight_t = out_weight.T.to(out_dtype)
         gram = (out_weight.T @ out_weight).to(compute_dtype)  # [H, H], symmetric
         gram_bias = (2.0 * out_weight.T @ out_bias).to(compute_dtype)
         bias_sq = out_bias.square().sum()  # a tensor: no host sync
         # On CUDA the composite kernel takes 16-bit activations: float32 heads (no autocast) take the torch route.
-        half = compute_dtype in (torch.float16, torch.bfloat16)
         tail_backend = kernel_backend if half or not features.is_cuda else "torch"
         rendered = features.new_empty(scales.shape[0], num_rays, self.clip_dim, dtype=torch.float32)
         group = max(1, max_rows_per_pass // max(flat.shape[0], 1))
@@ -231,7 +237,12 @@ class VQFFLanguageField(nn.Module):
             # The last hidden layer, the norms and the weighted sum: one Triton kernel, or the torch route.
             last_hidden = (hidden_weights[-1][0].T, hidden_weights[-1][1]) if hidden_weights else None
             summed, totals = composite_tail(x, weights, gram, gram_bias, bias_sq, last_hidden, tail_backend)
-            out = torch.addmm(out_bias[None] * totals.view(-1, 1), summed.float(), out_weight.T)
+            # Divided by the ray's total (the final normalization cancels a positive scale): the input is then a
+            # convex combination of 16-bit activations, so it cannot overflow float16; zero-weight rays stay zero.
+            totals = totals.view(-1, 1).float()
+            inverse = 1.0 / totals.clamp_min(1e-30)
+            bias = (out_bias[None] * (totals * inverse)).to(out_dtype)
+            out = torch.addmm(bias, (summed.float() * inverse).to(out_dtype), out_weight_t).float()
             rendered[m0:m1] = _normalized(out).view(m1 - m0, num_rays, self.clip_dim)
         return rendered
 
