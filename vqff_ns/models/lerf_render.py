@@ -66,9 +66,10 @@ class LerfFeatureRendering:
 
         Per chunk of ``config.eval_num_rays_per_chunk`` rays: proposal sampling, density and the language hash grids
         run once; only the scale-conditioned CLIP head runs per scale, on CUDA under the autocast of
-        ``config.feature_heads_autocast`` (fused path: on the samples that hold the ray's weight, all scales in one
-        batched computation; ``feature_render_stats`` records what was skipped). Renders in eval mode (restored after). :meth:`render_feature_sets` does
-        the same for several feature sets and the RGB image in one pass.
+        ``config.feature_heads_autocast`` (fused path: all scales in one batched computation, every language sample;
+        ``feature_render_stats`` records the path, precision, kernel backend and sample count). Renders in eval mode
+        (restored after). :meth:`render_feature_sets` does the same for several feature sets and the RGB image in one
+        pass.
 
         Args:
             camera: one camera (``cameras[i : i + 1]``).
