@@ -182,11 +182,11 @@ class VQFFLanguageField(nn.Module):
         The hidden layers run in ``compute_dtype`` (float16 on CUDA: tensor cores); norms and weights in float32; the
         last layer, once per ray and scale, in float16 with float32 accumulation when the heads are 16-bit (its input,
         the per-ray sum divided by the ray's total, is a convex combination of 16-bit activations), else float32; the
-        final normalization in float32. Scales are split into groups of at most ``max_rows_per_pass`` (sample, scale) rows (about
-        1.5 kB of activations per row in float16). With Triton (``kernel_backend``; auto: on CUDA) the last hidden
-        layer, the norms' quadratic form and the weighted sum run as one kernel that keeps the last activations in
-        registers (:func:`vqff_ns.kernels.heads.composite_tail`, float32 sums); the torch route writes them and
-        reads them twice (the Gram norms, a half-precision ``bmm``). Heads that do not expose their layers
+        final normalization in float32. Scales are split into groups of at most ``max_rows_per_pass`` (sample, scale)
+        rows (about 1.5 kB of activations per row in float16). With Triton (``kernel_backend``; auto: on CUDA) the
+        last hidden layer, the norms' quadratic form and the weighted sum run as one kernel that keeps the last
+        activations in registers (:func:`vqff_ns.kernels.heads.composite_tail`, float32 sums); the torch route writes
+        them and reads them twice (the Gram norms, a half-precision ``bmm``). Heads that do not expose their layers
         (tiny-cuda-nn) composite :meth:`clip` per scale instead.
 
         Returns:

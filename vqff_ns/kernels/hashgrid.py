@@ -7,8 +7,8 @@ is that computation in plain torch) up to float rounding, so runs trained with e
 
 The Triton backward adds each point's ``weight * grad`` into the table with float atomics, whose order is not
 fixed: gradients differ between runs in the last bits. The positions' gradient (nerfacto's density field makes its
-sample positions require one, for normals) comes from the same kernel, per level, summed in a fixed order. Under ``torch.use_deterministic_algorithms(True)`` the op
-takes the reference path instead.
+sample positions require one, for normals) comes from the same kernel, per level, summed in a fixed order. Under
+``torch.use_deterministic_algorithms(True)`` the op takes the reference path instead.
 """
 
 from __future__ import annotations
@@ -119,7 +119,8 @@ def hash_grid_encode(
 
     Returns:
         [N, L * F] features, level-major as nerfstudio's; differentiable in ``table`` and ``positions`` (Triton:
-        once, a second derivative raises InputError; the reference, taken when deterministic algorithms are on: any order).
+        once, a second derivative raises InputError; the reference, taken when deterministic algorithms are on: to
+        any order).
     """
     if positions.ndim != 2 or positions.shape[-1] != 3:
         raise InputError(f"positions must be [N, 3], got {list(positions.shape)}")
