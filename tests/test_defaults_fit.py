@@ -121,21 +121,21 @@ def test_a_value_given_that_cannot_work_is_still_refused(flags, message, tmp_pat
 def test_fitted_resolves_defaults_and_keeps_given_values():
     lossless, paper = QUANTIZER_PRESETS["lossless"], QUANTIZER_PRESETS["paper"]
     assert lossless == QuantizerConfig()  # the library's defaults are the CLI's
-    used, adapted = lossless.fitted(48, 64)  # image-resolution labels: at least 4 pixels per superpixel
+    used, adapted = lossless.fitted(48, 64, (12, 16))  # image-resolution labels: at least 4 pixels per superpixel
     assert (used.superpixels.n_superpixels, used.superpixels.compactness) == (768, 20.0)
     assert adapted == {"n_superpixels": {"asked": None, "default": 2048, "used": 768, "label_size": [48, 64]}}
-    used, adapted = paper.fitted(120, 160)
+    used, adapted = paper.fitted(120, 160, (120, 160))
     assert (used.superpixels.n_superpixels, used.superpixels.compactness, adapted) == (1024, 5.0, {})
     # The patch grid lives on the feature maps: the features' default count even with label_resolution 'image'.
-    patch, _ = QuantizerConfig(local_quantizer="patch").fitted(120, 160)
+    patch, _ = QuantizerConfig(local_quantizer="patch").fitted(120, 160, (120, 160))
     assert patch.superpixels.n_superpixels == 1024
-    given = QuantizerConfig(superpixels=SuperpixelConfig(300, 7.5))
-    used, adapted = given.fitted(24, 32)
+    given = QuantizerConfig(superpixels=SuperpixelConfig(300, 7.5, split_fraction=0.25))
+    used, adapted = given.fitted(24, 32, (24, 32))
     assert used == given and adapted == {}
     with pytest.raises(ValueError, match="--n-superpixels 300 is more than the 256 pixels of the 16x16"):
-        given.fitted(16, 16)
+        given.fitted(16, 16, (16, 16))
     # The paper preset records what it always did on maps its count fits (its files are byte-identical).
-    assert paper.fitted(120, 160)[0].to_dict()["superpixels"] == {
+    assert paper.fitted(120, 160, (120, 160))[0].to_dict()["superpixels"] == {
         "n_superpixels": 1024,
         "compactness": 5.0,
         "backend": "skimage",

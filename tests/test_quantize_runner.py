@@ -25,6 +25,9 @@ from vqff_ns.quantize.stages import Partition, frame_partition, frame_partition_
 from vqff_ns.quantize.superpixels import SuperpixelConfig
 
 CONFIG = QuantizerConfig(superpixels=SuperpixelConfig(32, backend="skimage"), batch_size=4, alpha=0.2)
+UNSPLIT = QuantizerConfig(superpixels=SuperpixelConfig(32, split_fraction=0.0), batch_size=4, alpha=0.2)
+"""CONFIG without superpixel splitting (which the default does at f = 1, in the local stage after the partition):
+the partition computed ahead is the frame's own."""
 SETS = {"clip": FeatureSetInfo(scales=[0.0, 0.5])}
 
 
@@ -128,14 +131,14 @@ def test_frame_source_declaration():
 def test_a_partition_of_the_announced_size_is_used_as_it_is(frames):
     frame = frames[0]
     size = tuple(frame.features["clip"].shape[1:3])
-    partition = frame_partition_ahead(frame.image, size, CONFIG)
+    partition = frame_partition_ahead(frame.image, size, UNSPLIT)
     assert isinstance(partition, Partition) and partition.feature_size == size and partition.weights is None
     future = Future()
     future.set_result(partition)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         for given in (partition, future):
-            assert local_stage(frame, CONFIG, ["clip"], partition=given).labels is partition.labels
+            assert local_stage(frame, UNSPLIT, ["clip"], partition=given).labels is partition.labels
     with pytest.raises(AttributeError):
         partition.segments = 1  # frozen
 
@@ -146,7 +149,7 @@ def test_a_partition_for_another_feature_size_is_recomputed_with_a_warning(frame
 
     import torch.nn.functional as F
 
-    config = dataclasses.replace(CONFIG, label_resolution=label_resolution)
+    config = dataclasses.replace(UNSPLIT, label_resolution=label_resolution)
     frame = frames[0]
     if label_resolution == "image":  # maps at half the image's resolution: the labels keep the image's shape
         coarse = F.avg_pool2d(frame.features["clip"].permute(0, 3, 1, 2), 2).permute(0, 2, 3, 1).contiguous()

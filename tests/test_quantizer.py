@@ -150,9 +150,11 @@ def _gt_source(scene_dir):
     return source, {"gt": FeatureSetInfo(scales=[float(v) for v in range(source.num_scales)])}
 
 
-def test_superpixels_ahead_at_the_image_resolution_give_the_same_file(synthetic_dir, tmp_path, monkeypatch):
+@pytest.mark.parametrize("split", [0.0, None], ids=["unsplit", "default-split"])
+def test_superpixels_ahead_at_the_image_resolution_give_the_same_file(split, synthetic_dir, tmp_path, monkeypatch):
     """Labels finer than the feature maps (the 'lossless' preset): the worker threads compute the labels and their
-    feature-pixel weights ahead; the file equals the inline one byte for byte."""
+    feature-pixel weights ahead; the file equals the inline one byte for byte. Where the superpixels are split (the
+    default at f = 2) the weights are computed once, in the local stage, for the split labels."""
     import dataclasses
     import threading
     import warnings
@@ -164,7 +166,8 @@ def test_superpixels_ahead_at_the_image_resolution_give_the_same_file(synthetic_
 
     scene_dir, _ = synthetic_dir
     source, info = _gt_source(scene_dir)
-    config = dataclasses.replace(CONFIG, label_resolution="image", alpha=0.1)
+    sp = dataclasses.replace(CONFIG.superpixels, split_fraction=split)
+    config = dataclasses.replace(CONFIG, superpixels=sp, label_resolution="image", alpha=0.1)
     half = (source.height // 2, source.width // 2)
 
     def coarse(i):  # the features at 1/2 of the image's resolution, the image at its own
@@ -196,10 +199,13 @@ def test_superpixels_ahead_at_the_image_resolution_give_the_same_file(synthetic_
         warnings.simplefilter("error")  # no "recomputing them in the main thread": the ahead labels were used
         quantize_frames(Ahead(), len(source), info, config, ahead_path, progress=False, superpixel_workers=2)
     assert ahead_path.read_bytes() == inline_path.read_bytes()
-    # Once per frame, on the superpixel threads (none recomputed in the main thread).
-    assert len(threads) == len(source) and all(name.startswith("superpixels") for name in threads), threads
+    # Once per frame: on the superpixel threads (none recomputed in the main thread), or after the split.
+    thread = "MainThread" if split is None else "superpixels"
+    assert len(threads) == len(source) and all(name.startswith(thread) for name in threads), threads
     vqff = VQFeatureField.load(ahead_path)
     assert vqff.image_size == (source.height, source.width) and vqff.feature_map_size == half
+    recorded = vqff.metadata["quantization"]["superpixels"]
+    assert recorded.get("split_fraction", 0.0) == (0.5 if split is None else 0.0)
 
 
 class _OrderRecorder(FrameSource):

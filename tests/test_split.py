@@ -14,11 +14,12 @@ import torch
 from vqff_ns.errors import InputError
 from vqff_ns.eval.masks import frame_counts, upsampled_iou
 from vqff_ns.quantize import stages
-from vqff_ns.quantize.config import QUANTIZER_PRESETS, QuantizerConfig, quantizer_config_from_dict
+from vqff_ns.quantize.config import QUANTIZER_PRESETS, QuantizerConfig, paper_preset, quantizer_config_from_dict
 from vqff_ns.quantize.local import decode_local, local_quantize
 from vqff_ns.quantize.split import split_partition, split_superpixels
 from vqff_ns.quantize.superpixels import SuperpixelConfig
 from vqff_ns.query.baseline import query_maps
+from vqff_ns.query.masks import QueryEngine
 from vqff_ns.synthetic.pan import PanScene, PanSceneConfig
 
 N_SUPERPIXELS = 384  # 48x64 pixels: 8 per superpixel, the lossless preset's density at 120x160 (2048 of 19,200)
@@ -27,6 +28,10 @@ GAIN_FLOOR = 0.08
 scene below (scene negatives, local codebooks). Measured +0.146: uncompressed 0.963, SLIC 0.842, SLIC + split 0.988."""
 GAP_FLOOR = -0.02
 """Lowest accepted gap of the split partition to the uncompressed maps there (the issue's goal; measured +0.025)."""
+DEFAULT_GAP_FLOOR = -0.02
+"""Lowest accepted gap of the default settings' file (local and global quantization, the query on the file) to the
+uncompressed maps on the f = 1 pan scene: the issue's goal. Measured +0.026 (uncompressed 0.963, default 0.989;
+without splitting 0.837: -0.126)."""
 
 
 def _two_halves(h: int, w: int, d: int = 4) -> torch.Tensor:
@@ -139,7 +144,8 @@ def test_a_file_quantized_with_splitting_reads_back_with_its_settings(pan_f1, tm
     )
     sets = {"clip": FeatureSetInfo(list(scene.scales))}
     vqff = quantize_frames(lambda i: frames[i], len(frames), sets, config, tmp_path / "s.vqff", progress=False)
-    slic_only = SuperpixelConfig(n_superpixels=round(N_SUPERPIXELS / 1.5))  # what SLIC makes before the split
+    # What SLIC makes before the split, not split (the default would split here: images at the features' size).
+    slic_only = SuperpixelConfig(n_superpixels=round(N_SUPERPIXELS / 1.5), split_fraction=0.0)
     plain_config = dataclasses.replace(config, superpixels=slic_only)
     plain = quantize_frames(lambda i: frames[i], len(frames), sets, plain_config, tmp_path / "p.vqff", progress=False)
     loaded = VQFeatureField.load(tmp_path / "s.vqff")
@@ -158,10 +164,13 @@ def test_the_settings_round_trip_through_the_file_record():
     record = config.to_dict()
     assert record["superpixels"]["split_fraction"] == 0.5 and record["superpixels"]["split_variance"] == 0.1
     assert quantizer_config_from_dict(record) == config
-    # Off, the record has no split keys (files made before the option stay byte-identical) and reads back as off.
-    plain = QUANTIZER_PRESETS["lossless"].to_dict()
+    # Off (as the default is fitted at f = 4), the record has no split keys (files made before the option stay
+    # byte-identical) and reads back as off; the default as given records None (fitted per file), and reads back so.
+    plain = QUANTIZER_PRESETS["lossless"].fitted(120, 160, (30, 40))[0].to_dict()
     assert "split_fraction" not in plain["superpixels"] and "split_variance" not in plain["superpixels"]
     assert quantizer_config_from_dict(plain).superpixels.split_fraction == 0.0
+    given = QUANTIZER_PRESETS["lossless"].to_dict()
+    assert given["superpixels"]["split_fraction"] is None and quantizer_config_from_dict(given) == QuantizerConfig()
 
 
 @pytest.mark.parametrize(
@@ -178,3 +187,102 @@ def test_the_settings_round_trip_through_the_file_record():
 def test_bad_values_are_refused(field, value):
     with pytest.raises(InputError, match=rf"{field} \(--{field.replace('_', '-')}\) must be a number in \[0, 1\)"):
         SuperpixelConfig(**{field: value})
+
+
+@pytest.mark.parametrize(
+    ("label_size", "feature_size", "used"),
+    [
+        ((120, 160), (120, 160), 0.5),
+        ((120, 160), (60, 80), 0.5),
+        ((120, 160), (30, 40), 0.0),
+        ((100, 100), (48, 48), 0.0),
+    ],
+    ids=["f=1", "f=2", "f=4", "f=2.08"],
+)
+def test_the_default_splits_where_the_labels_are_no_finer_than_twice_the_features(label_size, feature_size, used):
+    lossless = QUANTIZER_PRESETS["lossless"]
+    assert lossless.superpixels.split_fraction is None  # fitted to the maps
+    fitted, adapted = lossless.fitted(*label_size, feature_size)
+    assert fitted.superpixels.split_fraction == used and "split_fraction" not in adapted
+    # A value given is used as given (0: off) at any ratio.
+    for given in (0.0, 0.25):
+        config = dataclasses.replace(lossless, superpixels=SuperpixelConfig(split_fraction=given))
+        assert config.fitted(*label_size, feature_size)[0].superpixels.split_fraction == given
+    # The paper preset never splits: its labels are the feature maps' (as any config's with label_resolution
+    # 'features'), and so is the patch grid's.
+    for config in (QUANTIZER_PRESETS["paper"], paper_preset(superpixels=SuperpixelConfig(64))):
+        assert config.fitted(*feature_size, feature_size)[0].superpixels.split_fraction == 0.0
+    patch = QuantizerConfig(local_quantizer="patch")
+    assert patch.fitted(*patch.label_size(label_size, feature_size), feature_size)[0].superpixels.split_fraction == 0
+
+
+def _frames(scene: PanScene, features) -> list:
+    from vqff_ns.quantize.quantizer import FrameInput
+
+    return [FrameInput(scene.frame_names[i], scene.image(i), {"clip": features[i]}) for i in range(len(features))]
+
+
+def test_the_file_records_the_split_fraction_used(pan_f1, tmp_path):
+    from vqff_ns.quantize.quantizer import FeatureSetInfo, quantize_frames
+    from vqff_ns.vqff import VQFeatureField
+
+    scene, features = pan_f1
+    frames = _frames(scene, features)[:2]
+    sets = {"clip": FeatureSetInfo(list(scene.scales))}
+    config = dataclasses.replace(QUANTIZER_PRESETS["lossless"], superpixels=SuperpixelConfig(96), batch_size=2)
+    quantize_frames(lambda i: frames[i], 2, sets, config, tmp_path / "f1.vqff", progress=False)
+    recorded = VQFeatureField.load(tmp_path / "f1.vqff").metadata["quantization"]["superpixels"]
+    assert recorded["split_fraction"] == 0.5  # the value used, not None
+    assert quantizer_config_from_dict({"superpixels": recorded}).superpixels.split_fraction == 0.5
+    # Images at 4x the features (each feature pixel the mean of a 4x4 block): not split, and the record has no split
+    # keys (the bytes of files made before splitting existed).
+    coarse = [
+        dataclasses.replace(
+            f,
+            features={
+                "clip": torch.nn.functional.avg_pool2d(f.features["clip"].permute(0, 3, 1, 2), 4)
+                .permute(0, 2, 3, 1)
+                .contiguous()
+            },
+        )
+        for f in frames
+    ]
+    quantize_frames(lambda i: coarse[i], 2, sets, config, tmp_path / "f4.vqff", progress=False)
+    file = VQFeatureField.load(tmp_path / "f4.vqff")
+    assert file.feature_map_size == (12, 16) and file.image_size == (48, 64)
+    superpixels = file.metadata["quantization"]["superpixels"]
+    assert "split_fraction" not in superpixels and "split_variance" not in superpixels
+
+
+def _file_iou(scene: PanScene, features, config: QuantizerConfig, path) -> float:
+    """Mean IoU (scene negatives, objects covering >= 20 pixels) of the query on the file ``config`` quantizes the
+    frames into (superpixels, local and global quantization)."""
+    from vqff_ns.quantize.quantizer import FeatureSetInfo, quantize_frames
+
+    frames = _frames(scene, features)
+    sets = {"clip": FeatureSetInfo(list(scene.scales))}
+    engine = QueryEngine(quantize_frames(lambda i: frames[i], len(frames), sets, config, path, progress=False))
+    e = scene.embeddings
+    ious = []
+    for k in range(1, scene.num_instances):
+        result = engine.query(e[k], np.delete(e, k, axis=0), threshold=0.5)
+        for i in range(scene.num_frames):
+            gt = scene.instance_ids(i) == k
+            if frame_counts(gt, min_pixels=20):
+                ious.append(upsampled_iou(result.mask(i), gt))
+    return float(np.mean(ious))
+
+
+def test_the_default_is_within_0_02_of_the_uncompressed_maps_where_images_equal_the_features(pan_f1, tmp_path):
+    """Issue 26's goal at f = 1 (label resolution cannot help): the default settings, at the lossless preset's density
+    (N_SUPERPIXELS), now split, and their file's masks come within 0.02 IoU of the uncompressed maps'; without the
+    split (what the default was before) they do not."""
+    scene, features = pan_f1
+    uncompressed = _local_iou(scene, features, None)
+    default = dataclasses.replace(QUANTIZER_PRESETS["lossless"], superpixels=SuperpixelConfig(N_SUPERPIXELS))
+    unsplit = dataclasses.replace(default, superpixels=SuperpixelConfig(N_SUPERPIXELS, split_fraction=0.0))
+    got = _file_iou(scene, features, default, tmp_path / "default.vqff")
+    before = _file_iou(scene, features, unsplit, tmp_path / "unsplit.vqff")
+    print(f"IoU uncompressed {uncompressed:.3f}, default {got:.3f}, without splitting {before:.3f}")
+    assert got - uncompressed >= DEFAULT_GAP_FLOOR
+    assert before - uncompressed < DEFAULT_GAP_FLOOR

@@ -23,8 +23,9 @@ class QuantizerConfig:
     ``QUANTIZER_PRESETS['paper']`` keeps the paper's exact settings (superpixels at the feature maps' resolution,
     1024 of them, compactness 5, alpha 0.05, k-means++) and its files byte for byte.
 
-    A superpixel count or compactness left at None takes its default for the label maps at run time
-    (:meth:`fitted`): a default gives way to a frame too small for it (recorded in the file), a value given does not.
+    A superpixel count, compactness or split fraction left at None takes its default for the label and feature maps
+    at run time (:meth:`fitted`; the file records the values used): a default gives way to a frame too small for it
+    (recorded in the file), a value given does not.
     Nested configs given whole keep their own defaults (``KMeansConfig()`` seeds with k-means++): start from a
     preset with ``dataclasses.replace`` to change one value of it."""
 
@@ -106,13 +107,15 @@ class QuantizerConfig:
         'image' (the patch grid is over the feature maps)."""
         return "image" if self.label_resolution == "image" and self.local_quantizer == "superpixel" else "features"
 
-    def fitted(self, height: int, width: int) -> tuple[QuantizerConfig, dict[str, Any]]:
-        """The settings used on (height, width) label maps (:meth:`label_size`): the superpixel count and
-        compactness left at None take their defaults there (the count capped to the pixels), and a value given that
-        cannot work is refused (:meth:`check_frame_size`). Also returns what a default gave way to, by setting
-        (``{"n_superpixels": {"asked": None, "default": 2048, "used": 768, "label_size": [24, 32]}}``; empty when
-        nothing did): what the file records as ``metadata["adapted_defaults"]``."""
-        superpixels, adapted = self.superpixels.fitted(height, width, self.superpixel_resolution)
+    def fitted(self, height: int, width: int, feature_size: tuple[int, int]) -> tuple[QuantizerConfig, dict[str, Any]]:
+        """The settings used on (height, width) label maps (:meth:`label_size`) over feature maps of
+        ``feature_size`` (h, w): the superpixel count, compactness and split fraction left at None take their
+        defaults there (the count capped to the pixels; splitting on where the labels are at most 2x the features,
+        :data:`~vqff_ns.quantize.superpixels.DEFAULT_SPLIT_FRACTION`), and a value given that cannot work is refused
+        (:meth:`check_frame_size`). Also returns what a default gave way to, by setting (``{"n_superpixels":
+        {"asked": None, "default": 2048, "used": 768, "label_size": [24, 32]}}``; empty when nothing did): what the
+        file records as ``metadata["adapted_defaults"]``."""
+        superpixels, adapted = self.superpixels.fitted(height, width, self.superpixel_resolution, feature_size)
         config = self if superpixels is self.superpixels else replace(self, superpixels=superpixels)
         config.check_frame_size(height, width)
         return config, adapted

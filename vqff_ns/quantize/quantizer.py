@@ -109,7 +109,8 @@ class QuantizeJob:
             if not name or "/" in name:
                 raise ValueError(f"feature-set name {name!r} must be non-empty and contain no '/'")
         if self.frame_size is not None and self.config.superpixel_resolution == "features":  # 'image': per frame
-            self.config.fitted(int(self.frame_size[0]), int(self.frame_size[1]))
+            size = (int(self.frame_size[0]), int(self.frame_size[1]))
+            self.config.fitted(*size, size)
         self.source = as_frame_source(self.source)
 
     @property
@@ -143,15 +144,17 @@ class QuantizeJob:
             meta.setdefault("query_threshold", threshold)
         return meta
 
-    def settings_used(self, label_size: tuple[int, int]) -> dict[str, Any]:
-        """The settings used on the file's label maps (defaults fitted to them) and what gave way, if anything."""
-        used, adapted = self.config.fitted(*label_size)
+    def settings_used(self, label_size: tuple[int, int], feature_size: tuple[int, int]) -> dict[str, Any]:
+        """The settings used on the file's label maps over its feature maps (defaults fitted to them) and what gave
+        way, if anything."""
+        used, adapted = self.config.fitted(*label_size, feature_size)
         return {"quantization": used.to_dict(), **({"adapted_defaults": adapted} if adapted else {})}
 
     def adapted_defaults(self, frame: FrameInput) -> dict[str, Any]:
         """The defaults that give way to ``frame``'s label maps (:meth:`QuantizerConfig.fitted`); empty if none."""
-        label_size = self.config.label_size(np.asarray(frame.image).shape[:2], check_frame(frame, None))
-        return self.config.fitted(*label_size)[1]
+        size = check_frame(frame, None)
+        label_size = self.config.label_size(np.asarray(frame.image).shape[:2], size)
+        return self.config.fitted(*label_size, size)[1]
 
 
 def run_job(

@@ -348,11 +348,11 @@ class VQFFWriter:
         num_batches: int,
         sets: dict[str, FeatureSetInfo],
         metadata: dict[str, Any] | None = None,
-        fitted: Callable[[tuple[int, int]], dict[str, Any]] | None = None,
+        fitted: Callable[[tuple[int, int], tuple[int, int]], dict[str, Any]] | None = None,
     ) -> VQFeatureField:
         """Assembles the finished batches into the file (atomically) and removes the work dir. ``fitted``: metadata
-        entries that depend on the label maps' (H, W), given it once they are assembled (they replace
-        ``metadata``'s own, in place)."""
+        entries that depend on the label maps' (H, W) and the feature maps' (h, w), given them once they are
+        assembled (they replace ``metadata``'s own, in place)."""
         missing = self._missing(range(num_batches))
         if missing and self.distributed.is_distributed:
             raise DistributedError(
@@ -363,7 +363,7 @@ class VQFFWriter:
             raise RuntimeError(f"cannot finalize: batches {missing} are not finished")
         vqff = assemble([self.read_batch(i) for i in range(num_batches)], sets, metadata)
         if fitted is not None:
-            vqff.metadata.update(fitted(tuple(int(v) for v in vqff.labels.shape[1:])))
+            vqff.metadata.update(fitted(vqff.image_size, vqff.feature_map_size))
         vqff.save(self.output)
         shutil.rmtree(self.parts, ignore_errors=True)  # the lock too
         self._lock = None

@@ -150,7 +150,7 @@ def frame_partition(
     ``guide``: :func:`~vqff_ns.quantize.superpixels.feature_guide` of the frame, for feature-aware superpixels."""
     image = np.asarray(image)
     target = config.label_size(image.shape[:2], size)
-    config, _ = config.fitted(*target)
+    config, _ = config.fitted(*target, size)
     if config.local_quantizer == "patch":
         patch = config.patch_size
         if patch is None:
@@ -182,13 +182,21 @@ def frame_partition_ahead(
 ) -> Partition:
     """:func:`frame_partition` plus, for label maps finer than the feature maps, their
     :func:`~vqff_ns.quantize.local.superpixel_feature_weights` (on the CPU): all of a frame's local quantization that
-    needs only its image, for worker threads ahead of its feature maps (``quantize.runner.BatchRunner``)."""
+    needs only its image, for worker threads ahead of its feature maps (``quantize.runner.BatchRunner``). No weights
+    where the superpixels will be split (:func:`local_stage` computes them for the split labels)."""
     size = (int(size[0]), int(size[1]))
     labels, segments = frame_partition(image, size, config)
     weights = None
-    if tuple(labels.shape) != size:
+    if tuple(labels.shape) != size and not _splits(config, labels.shape, size):
         weights = superpixel_feature_weights(labels, segments, size, config.upsample_weights)
     return Partition(labels, segments, weights, size)
+
+
+def _splits(config: QuantizerConfig, label_size: tuple[int, int], size: tuple[int, int]) -> bool:
+    """Whether ``config`` splits superpixels (:func:`~vqff_ns.quantize.split.split_partition`) of (H, W) label maps
+    over (h, w) feature maps: a split fraction given or fitted there above 0."""
+    fitted, _ = config.fitted(*label_size, size)
+    return fitted.local_quantizer == "superpixel" and bool(fitted.superpixels.split_fraction)
 
 
 def partition_needs_features(config: QuantizerConfig) -> bool:
@@ -264,7 +272,7 @@ def local_stage(
     """
     size = check_frame(frame, expected_sets)
     label_size = config.label_size(np.asarray(frame.image).shape[:2], size)
-    config, _ = config.fitted(*label_size)
+    config, _ = config.fitted(*label_size, size)
     device = torch.device(config.device)
     t = time.perf_counter()
     guide = None

@@ -36,6 +36,14 @@ frames on the CPU)."""
 DEFAULT_COMPACTNESS: dict[str, float] = {"features": 5.0, "image": 20.0}
 """SLIC compactness when none is asked, by label resolution: the paper's 5 at the feature maps' resolution; at the
 image's SLIC needs 20 (at 5 it merges into about half the superpixels asked for on textured images)."""
+DEFAULT_SPLIT_FRACTION: dict[str, float] = {"features": 0.0, "image": 0.5}
+"""Superpixel splitting when none is asked, by label resolution: off at the feature maps' resolution (the paper's
+partition); 0.5 at the image's where the label maps are at most :data:`SPLIT_MAX_LABEL_RATIO` times the feature maps'
+(per side), off where they are finer. Measured (docs/benchmarks.md, issue 26): with labels no finer than 2x the
+features the split closes the IoU gap to the uncompressed maps (f = 1: -0.05/-0.08 -> +0.013/-0.011) and stores fewer
+bytes; at 4x it does not help and costs CPU time."""
+SPLIT_MAX_LABEL_RATIO = 2.0
+"""The finest label maps (label pixels per feature pixel, along the longer-ratio side) the default split is on for."""
 
 
 @dataclass
@@ -59,11 +67,13 @@ class SuperpixelConfig:
     feature_weight: float = 10.0
     """Weight of the feature components against colour: each component is scaled to this standard deviation in
     CIELAB units (L spans 0-100)."""
-    split_fraction: float = 0.0
+    split_fraction: float | None = None
     """Splitting high-variance superpixels (``vqff_ns.quantize.split``): SLIC makes n_superpixels / (1 + this)
     superpixels, then up to this fraction of them, those whose features vary most (pixels x the mean over scales of
     1 - |spherical mean|), are split in two by a 2-means on their features (so a superpixel across an edge the colour
-    does not show stops averaging two objects); the total stays about n_superpixels. 0 (default): off."""
+    does not show stops averaging two objects); the total stays about n_superpixels. 0: off. None (default): 0.5
+    where the label maps are at the image's resolution and at most 2x the feature maps' (images no larger than twice
+    the features), else off (the paper preset never splits); the file records the value used."""
     split_variance: float = 0.0
     """With split_fraction: only superpixels whose variance (1 - |spherical mean|, averaged over scales; 0 to 1)
     exceeds this are split (0: the fraction alone decides)."""
@@ -86,20 +96,27 @@ class SuperpixelConfig:
         if not np.isfinite(self.feature_weight) or self.feature_weight <= 0:
             raise InputError(f"feature_weight must be a finite number > 0, got {self.feature_weight!r}")
         for name, value in (("split_fraction", self.split_fraction), ("split_variance", self.split_variance)):
+            if name == "split_fraction" and value is None:
+                continue  # fitted to the label maps (:meth:`fitted`)
             if isinstance(value, bool) or not isinstance(value, int | float | np.number) or not 0 <= value < 1:
                 raise InputError(
                     f"{name} (--{name.replace('_', '-')}) must be a number in [0, 1) (0: off), got {value!r}"
                 )
 
     def fitted(
-        self, height: int, width: int, resolution: LabelResolution = "features"
+        self,
+        height: int,
+        width: int,
+        resolution: LabelResolution = "features",
+        feature_size: tuple[int, int] | None = None,
     ) -> tuple[SuperpixelConfig, dict[str, Any]]:
-        """The settings used on (height, width) label maps at ``resolution``: each value left at None takes its
-        default there (:data:`DEFAULT_SUPERPIXELS` capped to the pixels over :data:`MIN_PIXELS_PER_SUPERPIXEL`,
-        :data:`DEFAULT_COMPACTNESS`); a count given
-        that cannot work is refused (:meth:`check_frame_size`). Also returns what a default had to give way to the
-        frame (``{"n_superpixels": {"asked": None, "default": 2048, "used": 768, "label_size": [24, 32]}}``), empty
-        when nothing did."""
+        """The settings used on (height, width) label maps at ``resolution`` over feature maps of ``feature_size``
+        (None: the label maps' own): each value left at None takes its default there (:data:`DEFAULT_SUPERPIXELS`
+        capped to the pixels over :data:`MIN_PIXELS_PER_SUPERPIXEL`, :data:`DEFAULT_COMPACTNESS`,
+        :data:`DEFAULT_SPLIT_FRACTION` where the labels are at most :data:`SPLIT_MAX_LABEL_RATIO` times the features);
+        a count given that cannot work is refused (:meth:`check_frame_size`). Also returns what a default had to give
+        way to the frame (``{"n_superpixels": {"asked": None, "default": 2048, "used": 768, "label_size": [24,
+        32]}}``), empty when nothing did."""
         adapted: dict[str, Any] = {}
         n = self.n_superpixels
         if n is None:
@@ -113,10 +130,15 @@ class SuperpixelConfig:
                     "label_size": [int(height), int(width)],
                 }
         compactness = DEFAULT_COMPACTNESS[resolution] if self.compactness is None else self.compactness
-        if n == self.n_superpixels and compactness == self.compactness:
+        split = self.split_fraction
+        if split is None:
+            fh, fw = (int(height), int(width)) if feature_size is None else (int(v) for v in feature_size)
+            ratio = max(int(height) / max(1, fh), int(width) / max(1, fw))
+            split = DEFAULT_SPLIT_FRACTION[resolution] if ratio <= SPLIT_MAX_LABEL_RATIO else 0.0
+        if (n, compactness, split) == (self.n_superpixels, self.compactness, self.split_fraction):
             config = self
         else:
-            config = replace(self, n_superpixels=n, compactness=compactness)
+            config = replace(self, n_superpixels=n, compactness=compactness, split_fraction=split)
         config.check_frame_size(height, width)
         return config, adapted
 
@@ -187,7 +209,8 @@ def compute_superpixels(
     Args:
         image: uint8 RGB image [H, W, 3] (a float image in [0, 1] is accepted too).
         config: superpixel parameters (a count or compactness left at None: the paper's, the count capped to the
-            pixels; :meth:`SuperpixelConfig.fitted` gives those of label maps at the image's resolution).
+            pixels; a split fraction left at None: none; :meth:`SuperpixelConfig.fitted` gives those of label maps at
+            the image's resolution).
         size: optional (h, w) to resize the image to first, e.g. the feature-map resolution.
         guide: for feature-aware superpixels (``config.feature_components > 0``), :func:`feature_guide` of the
             frame's coarsest-scale map at any resolution (upsampled bilinearly to the label map's).

@@ -138,11 +138,12 @@ PresetFlag = Annotated[
     PresetName,
     tyro.conf.arg(
         help="Quantizer settings the flags below start from: 'lossless' (the default: superpixels at the image's "
-        "resolution, 2048, compactness 20, alpha 0.025, k-means|| seeding: masks within 0.02 IoU of the uncompressed "
-        "maps in the lossless benchmark) or 'paper' (the paper's exact settings and files: superpixels at the feature "
-        "maps' resolution, 1024, compactness 5, alpha 0.05, k-means++). A superpixel count left out is capped to the "
-        "label maps' pixels (noted, and recorded in the file). Read before the other flags, which override single "
-        "values of it."
+        "resolution, 2048, compactness 20, alpha 0.025, k-means|| seeding, and --split-fraction 0.5 where the images "
+        "are at most twice the feature maps (none where finer): masks within 0.02 IoU of the uncompressed maps in the "
+        "lossless benchmark) or 'paper' (the paper's exact settings and files: superpixels at the feature maps' "
+        "resolution, 1024, compactness 5, alpha 0.05, k-means++, no splitting). A superpixel count left out is capped "
+        "to the label maps' pixels (noted, and recorded in the file). Read before the other flags, which override "
+        "single values of it."
     ),
 ]
 """``--preset`` as ``quantize`` and ``export`` take it (:func:`parse_args` applies it)."""

@@ -124,7 +124,8 @@ class Quantize:
         scales = self.scales if self.scales is not None else [float(i) for i in range(source.num_scales)]
         if len(scales) != source.num_scales:
             raise InputError(f"--scales has {len(scales)} values but the feature maps have {source.num_scales} scales")
-        config.fitted(*config.label_size(source.image_size, (source.height, source.width)))  # before any work
+        size = (source.height, source.width)
+        config.fitted(*config.label_size(source.image_size, size), size)  # before any work
         # The encoder recorded beside the features (ns-vqff synth writes it) wins; a contradicting --clip-model fails.
         spec = features_encoder_spec(self.features_dir, self.encoder.spec())
         if spec is not None and spec.get("dim") not in (None, source.dim):
