@@ -82,9 +82,12 @@ def _replace(config: QuantizerConfig, n_superpixels: int | None = None, **change
 
 def rows(n: int) -> dict[str, QuantizerConfig]:
     """The ablation's quantizers (n: the paper's superpixel count). At the image's resolution SLIC needs a higher
-    compactness than the paper's 5 (textured images: at 5 it merges into about half the superpixels asked for)."""
+    compactness than the paper's 5 (textured images: at 5 it merges into about half the superpixels asked for).
+    Rows 0-11 split no superpixel (``split_fraction`` 0, as they were measured; the default splits where the labels
+    are at most 2x the features); row 15 is the lossless preset as it is, its split fitted to f."""
     paper = QUANTIZER_PRESETS["paper"]
-    image = _replace(paper, label_resolution="image", compactness=20.0)
+    lossless = _replace(QUANTIZER_PRESETS["lossless"], split_fraction=0.0)
+    image = _replace(paper, label_resolution="image", compactness=20.0, split_fraction=0.0)
     return {
         "paper (labels at feature res.)": _replace(paper, n),
         f"paper, {4 * n} superpixels": _replace(paper, 4 * n),
@@ -96,7 +99,7 @@ def rows(n: int) -> dict[str, QuantizerConfig]:
         f"image res., {2 * n} superpixels, alpha 0.025 (k-means++)": _replace(image, 2 * n, alpha=0.025),
         "lossless + feature-aware SLIC (3 PCA comps)": _replace(image, 2 * n, alpha=0.025, feature_components=3),
         f"1/2 image res., {2 * n} superpixels, alpha 0.025": _replace(image, 2 * n, alpha=0.025, label_downscale=2),
-        "the lossless preset (row 7 with k-means|| seeding)": _replace(QUANTIZER_PRESETS["lossless"], 2 * n),
+        "the lossless preset without splitting (row 7 with k-means|| seeding)": _replace(lossless, 2 * n),
         "paper, k-means|| seeding": _replace(paper, n, kmeans=KMeansConfig(init="kmeans||")),
         "lossless + splitting, fraction 0.5 (SLIC 2/3 of the count)": _replace(
             QUANTIZER_PRESETS["lossless"], 2 * n, split_fraction=0.5
@@ -107,6 +110,7 @@ def rows(n: int) -> dict[str, QuantizerConfig]:
         f"lossless, {3 * n} superpixels + splitting 0.5": _replace(
             QUANTIZER_PRESETS["lossless"], 3 * n, split_fraction=0.5
         ),
+        "the lossless preset (splitting 0.5 where f <= 2, else none)": _replace(QUANTIZER_PRESETS["lossless"], 2 * n),
     }
 
 
