@@ -80,11 +80,8 @@ def train_or_reuse(work: Path, gconfig, reuse: Path | None, device: str) -> tupl
         return data, run, None  # reused
     t = time.perf_counter()
     scene_dir = write_scene(room_scene(gconfig), work / "scene", None, write_features=False, overwrite=True)
-    trainer = world_clip_trainer_config(scene_dir, work / "outputs", gconfig, device)
-    # The peers score views they trained on (LangSplat renders its training views, 3D-OVS trains on all images):
-    # nerfstudio-data would hold 10% out, some of them labelled.
-    trainer.pipeline.datamanager.dataparser.eval_mode = "all"
-    run = train(trainer)
+    # On every view (the recipe's train_on_every_view): the peers score views they trained on.
+    run = train(world_clip_trainer_config(scene_dir, work / "outputs", gconfig, device))
     return scene_dir, run, time.perf_counter() - t
 
 

@@ -77,7 +77,7 @@ class GroundingConfig:
     """Sizes of the grounding run (defaults: the CI size, about two minutes on one CPU thread)."""
 
     num_frames: int = 24
-    """Views on the camera arc (nerfstudio's dataparser holds 10% out of training; all are exported)."""
+    """Views on the camera arc (all trained on, as the peers' protocols do, and all exported)."""
     image_size: tuple[int, int] = (72, 96)
     """Image height and width of the scene."""
     arc_degrees: float = 90.0

@@ -45,7 +45,7 @@ class TextSceneConfig:
     """A synthetic scene whose features are an open_clip model's embeddings of its instance names."""
 
     num_frames: int = 24
-    """Views on the orbit (nerfstudio's dataparser holds out 10% for eval)."""
+    """Views on the orbit (the recipes train on every one: ``recipes.training.train_on_every_view``)."""
     image_size: tuple[int, int] = (96, 128)
     """Image height and width."""
     num_scales: int = 4

@@ -1,6 +1,7 @@
 """Tiny CPU training: the one place where a nerfstudio ``TrainerConfig`` is set for a short run on a CPU
 (:func:`tiny_cpu_trainer`, used by the recipes, the tests and the benchmarks), and the recipes' trainer configs on the
-synthetic scene's precomputed features (vqff-lerf, vqff-langsplat).
+synthetic scene's precomputed features (vqff-lerf, vqff-langsplat), which train on every view as the peers' protocols
+do (:func:`train_on_every_view`).
 
 Sizes here (``TINY_LERF_MODEL``, the langsplat settings) are chosen for 2 CPU cores: a few hundred iterations in one
 to three minutes. They are not quality settings; the method presets are.
@@ -59,6 +60,16 @@ def tiny_cpu_trainer(
         scheduler = config.optimizers[group]["scheduler"]
         if scheduler is not None:
             scheduler.max_steps = max(iterations, 1)
+    return config
+
+
+def train_on_every_view(config):
+    """``config`` (a ``TrainerConfig`` on nerfstudio-data, changed in place and returned) set to train on every frame:
+    the dataparser's ``eval_mode='all'`` (``ns-train ... nerfstudio-data --eval-mode all``, as the docs' commands run),
+    where its default holds 10% of the frames out as eval-only. The peers score views they trained on (LangSplat renders
+    its training views, 3D-OVS trains on all images), so a labelled frame held out would become a novel view and
+    ``ns-vqff eval`` warns about it (``vqff_ns.eval.sources.held_out_warnings``)."""
+    config.pipeline.datamanager.dataparser.eval_mode = "all"
     return config
 
 
@@ -138,8 +149,9 @@ def lerf_variant_trainer_config(
 
 def _learn_synthetic_features(config, scene_dir: Path, output_dir: Path, iterations: int, device: str):
     """``config`` (a vqff-lerf ``TrainerConfig``) set to learn the scene's precomputed features for ``iterations``
-    (:func:`tiny_cpu_trainer`, experiment 'synthetic', learning-rate decays over the run): precomputed teacher with
-    the scene's encoder spec, no DINO, no camera optimization (exact poses)."""
+    (:func:`tiny_cpu_trainer`, experiment 'synthetic', learning-rate decays over the run) on every view
+    (:func:`train_on_every_view`): precomputed teacher with the scene's encoder spec, no DINO, no camera
+    optimization (exact poses)."""
     config = tiny_cpu_trainer(
         config,
         scene_dir,
@@ -156,13 +168,14 @@ def _learn_synthetic_features(config, scene_dir: Path, output_dir: Path, iterati
     dm.cache_dir = Path(output_dir) / "cache"
     dm.teacher_progress = False
     config.pipeline.model.camera_optimizer.mode = "off"  # exact synthetic poses
-    return config
+    return train_on_every_view(config)
 
 
 def langsplat_trainer_config(
     scene_dir: Path, output_dir: Path, iterations: int, device: Literal["cpu", "cuda"] = "cpu", num_random: int = 1500
 ):
-    """A vqff-langsplat ``TrainerConfig`` learning the scene's precomputed features, small CPU settings."""
+    """A vqff-langsplat ``TrainerConfig`` learning the scene's precomputed features on every view
+    (:func:`train_on_every_view`), small CPU settings."""
     config = tiny_cpu_trainer(
         copy.deepcopy(vqff_langsplat.config),
         scene_dir,
@@ -179,7 +192,7 @@ def langsplat_trainer_config(
     model.num_random, model.random_scale = num_random, 3.0
     model.num_downscales, model.sh_degree = 0, 1
     model.warmup_length = NEVER  # no densification in a few hundred CPU iterations
-    return config
+    return train_on_every_view(config)
 
 
 def train(config, num_threads: int | None = None) -> Path:
