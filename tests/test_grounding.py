@@ -19,7 +19,9 @@ import pytest
 # cat" 0.593 and 0.635; this session (load average ~12): 0.611 / 0.607 in pytest (the shared fixture), 0.633 / 0.651
 # in the benchmark's process; absent prompts ("dog", "banana", "car") empty on every frame. A mask of every pixel
 # scores the cat's area share, 0.10, an empty mask 0, so the floors below are far above either. "coffee cup" is not
-# held to a floor: 0.04 at 200 iterations, 0.57 at 600 (the mug is small: 4% of a frame, tiles of 7 to 36 px).
+# held to a floor: 0.04 at 200 iterations, 0.57 at 600 (the mug is small: 4% of a frame, tiles of 7 to 36 px). Since
+# the recipes train on every view (issue 26; nerfstudio-data held 10% out before), on the same VM: "cat" 0.645 -> 0.701
+# through the VQ-FF, 0.654 -> 0.709 rendered, localization 1.00; "coffee cup" 0.098 -> 0 (localization 0.75 -> 0.46).
 IOU_FLOOR = 0.4
 """Margin 0.2 below the measured 0.607 (four times the all-pixel mask's IoU)."""
 LOCALIZATION_FLOOR = 0.75

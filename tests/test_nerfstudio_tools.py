@@ -104,9 +104,11 @@ def _finish(method: str, trainer, config_path: Path) -> ToolRun:
 
 
 def _small(config, data: Path, output_dir: Path):
-    """A TrainerConfig at ITERATIONS on the CPU, one checkpoint at the end, no evaluation, no viewer."""
+    """A TrainerConfig at ITERATIONS on the CPU, one checkpoint at the end, no evaluation, no viewer, with
+    nerfstudio-data's default hold-out (the recipes train on every view; ns-eval here scores the one held out)."""
     config.data = data
     config.pipeline.datamanager.data = data
+    config.pipeline.datamanager.dataparser.eval_mode = "fraction"
     config.output_dir = output_dir
     config.max_num_iterations = config.steps_per_save = ITERATIONS
     config.steps_per_eval_batch = config.steps_per_eval_image = config.steps_per_eval_all_images = 10**9

@@ -29,7 +29,8 @@ ITERATIONS = 200
 """vqff-langsplat's training iterations."""
 # Measured on the 2-core dev VM, one thread (docs/benchmarks.md, "The whole pipeline on CPU"): vqff-langsplat 0.797 at
 # 200 iterations (field 0.823, VQ-FF vs field 0.878, decoded cosine 0.999; 154 s for the whole run, unloaded) and
-# 0.80 at 300; the world-CLIP vqff-lerf demo run 0.61-0.62 (200 iterations).
+# 0.80 at 300; the world-CLIP vqff-lerf demo run 0.61-0.62 (200 iterations). Every view in training (the recipes since
+# issue 26; 10% were held out before), the same VM: vqff-langsplat 0.802 -> 0.787, vqff-lerf 0.645 -> 0.701.
 IOU_FLOOR = {"langsplat": 0.6, "lerf": 0.35}
 ENCODER = {"langsplat": "vqff-tiny-clip", "lerf": "vqff-world-clip"}
 """The text encoder each run's file records (``--prompt`` needs nothing else)."""
