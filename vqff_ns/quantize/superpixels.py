@@ -43,7 +43,7 @@ partition); 0.5 at the image's where the label maps are at most :data:`SPLIT_MAX
 features the split closes the IoU gap to the uncompressed maps (f = 1: -0.05/-0.08 -> +0.013/-0.011) and stores fewer
 bytes; at 4x it does not help and costs CPU time."""
 SPLIT_MAX_LABEL_RATIO = 2.0
-"""The finest label maps (label pixels per feature pixel, along the longer-ratio side) the default split is on for."""
+"""The finest label maps the default split is on for: label pixels per feature pixel, the larger of the two sides'."""
 
 
 @dataclass
