@@ -263,9 +263,17 @@ def shutdown() -> None:
 
 @contextlib.contextmanager
 def distributed_session(device: str | torch.device = "cpu", backend: str | None = None) -> Iterator[DistributedContext]:
-    """:func:`init_distributed` for the body, :func:`shutdown` after it (what the CLI subcommands use)."""
+    """:func:`init_distributed` for the body, :func:`shutdown` after it (what the CLI subcommands use).
+
+    After a body that ended normally on every rank, the ranks meet at a barrier before leaving the group, so that no
+    rank tears its group down while another still uses it (a gloo rank that left first while rank 0 was still
+    assembling the file could abort at exit). After an error the ranks leave at once (the others may be gone)."""
     context = init_distributed(device, backend)
     try:
         yield context
-    finally:
+    except BaseException:
         shutdown()
+        raise
+    with contextlib.suppress(Exception):  # a rank that failed on its own has left: nothing to wait for
+        context.barrier()
+    shutdown()
