@@ -104,14 +104,10 @@ class SuperpixelConfig:
                 )
 
     def fitted(
-        self,
-        height: int,
-        width: int,
-        resolution: LabelResolution = "features",
-        feature_size: tuple[int, int] | None = None,
+        self, height: int, width: int, resolution: LabelResolution, feature_size: tuple[int, int]
     ) -> tuple[SuperpixelConfig, dict[str, Any]]:
-        """The settings used on (height, width) label maps at ``resolution`` over feature maps of ``feature_size``
-        (None: the label maps' own): each value left at None takes its default there (:data:`DEFAULT_SUPERPIXELS`
+        """The settings used on (height, width) label maps at ``resolution`` over (h, w) feature maps of
+        ``feature_size``: each value left at None takes its default there (:data:`DEFAULT_SUPERPIXELS`
         capped to the pixels over :data:`MIN_PIXELS_PER_SUPERPIXEL`, :data:`DEFAULT_COMPACTNESS`,
         :data:`DEFAULT_SPLIT_FRACTION` where the labels are at most :data:`SPLIT_MAX_LABEL_RATIO` times the features);
         a count given that cannot work is refused (:meth:`check_frame_size`). Also returns what a default had to give
@@ -132,7 +128,7 @@ class SuperpixelConfig:
         compactness = DEFAULT_COMPACTNESS[resolution] if self.compactness is None else self.compactness
         split = self.split_fraction
         if split is None:
-            fh, fw = (int(height), int(width)) if feature_size is None else (int(v) for v in feature_size)
+            fh, fw = (int(v) for v in feature_size)
             ratio = max(int(height) / max(1, fh), int(width) / max(1, fw))
             split = DEFAULT_SPLIT_FRACTION[resolution] if ratio <= SPLIT_MAX_LABEL_RATIO else 0.0
         if (n, compactness, split) == (self.n_superpixels, self.compactness, self.split_fraction):
