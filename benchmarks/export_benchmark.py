@@ -70,15 +70,22 @@ def render_relevancy(source, feature_set: str, positive: torch.Tensor, negatives
 
 
 def record_render_stats(model, render_path: str | None) -> list[dict] | None:
-    """Sets vqff-lerf's render path (``path`` or ``path:kernel_backend``, e.g. ``fused:triton``) and collects
-    ``feature_render_stats`` after every view the export renders (None for models without the setting)."""
+    """Sets vqff-lerf's render path (``path``, ``path:kernel_backend``, ``path:kernel_backend:tolerance`` or
+    ``path:kernel_backend:tolerance:kernel_layers``, e.g. ``fused:triton``, ``fused:triton:0``, ``fused:triton:0.005:all``) and collects ``feature_render_stats`` after every view the export renders
+    (None for models without the setting)."""
     if not hasattr(model.config, "feature_render_path"):
         return None
     if render_path is not None:
-        path, _, backend = render_path.partition(":")
+        path, _, rest = render_path.partition(":")
+        backend, _, rest = rest.partition(":")
+        tolerance, _, layers = rest.partition(":")
         model.config.feature_render_path = path
         if backend:
             model.set_kernel_backend(backend)
+        if tolerance:
+            model.config.feature_render_tolerance = float(tolerance)
+        if layers:
+            model.config.feature_head_kernel_layers = layers
     collected: list[dict] = []
     inner = model.render_feature_sets
 
@@ -101,6 +108,11 @@ def summarize_render_stats(per_view: list[dict]) -> dict:
         "heads_precision": per_view[0]["heads_precision"],
         "kernel_backend": per_view[0]["kernel_backend"],
         "language_samples": sum(v["language_samples"] for v in per_view),
+        **{
+            key: sum(v[key] for v in per_view)
+            for key in ("clip_head_samples", "clip_rays_rendered_again")
+            if key in per_view[0]
+        },
     }
 
 
@@ -363,8 +375,9 @@ def main() -> None:
         nargs="*",
         default=None,
         help="vqff-lerf: export once per render path, each 'reference', 'fused' or 'auto', optionally with the hash "
-        "grids' kernel backend as 'fused:triton' / 'reference:torch' (the first is the baseline whose query results "
-        "the others are compared with); default: the run's setting, once",
+        "grids' kernel backend as 'fused:triton' / 'reference:torch', the fused path's feature_render_tolerance as "
+        "'fused:triton:0' and its feature_head_kernel_layers as 'fused:triton:0.005:all' (the first is the baseline "
+        "whose query results the others are compared with); default: the run's setting, once",
     )
     parser.add_argument(
         "--presets",

@@ -30,13 +30,17 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-PATHS = {  # name -> (feature_render_path, feature_heads_autocast, kernel_backend)
-    "baseline": ("reference", "float16", "torch"),
-    "reference_triton": ("reference", "float16", "triton"),
-    "fused_torch": ("fused", "float16", "torch"),
-    "fused": ("fused", "float16", "triton"),
-    "fused_bfloat16": ("fused", "bfloat16", "triton"),
-    "reference_float32": ("reference", "off", "torch"),
+PATHS = {  # name -> (feature_render_path, heads autocast, kernel_backend, tolerance, feature_head_kernel_layers)
+    "baseline": ("reference", "float16", "torch", 0.0, "last"),
+    "reference_triton": ("reference", "float16", "triton", 0.0, "last"),
+    "fused_torch": ("fused", "float16", "torch", 0.0, "last"),
+    "fused_exact": ("fused", "float16", "triton", 0.0, "last"),
+    "fused": ("fused", "float16", "triton", 0.005, "last"),
+    "fused_all_layers": ("fused", "float16", "triton", 0.005, "all"),
+    "fused_all_layers_exact": ("fused", "float16", "triton", 0.0, "all"),
+    "fused_tolerance_0.02": ("fused", "float16", "triton", 0.02, "last"),
+    "fused_bfloat16": ("fused", "bfloat16", "triton", 0.005, "last"),
+    "reference_float32": ("reference", "off", "torch", 0.0, "last"),
 }
 GUARD_MIN, GUARD_MEAN = 0.9999, 0.99999
 
@@ -47,9 +51,11 @@ def sync() -> None:
 
 
 def configure(model, name: str) -> None:
-    path, precision, backend = PATHS[name]
+    path, precision, backend, tolerance, layers = PATHS[name]
     model.config.feature_render_path = path
     model.config.feature_heads_autocast = precision
+    model.config.feature_render_tolerance = tolerance
+    model.config.feature_head_kernel_layers = layers
     model.set_kernel_backend(backend)
 
 
@@ -178,7 +184,10 @@ def main() -> None:
         "num_language_samples": model.config.num_language_samples,
         "feature_head_rows_per_pass": model.config.feature_head_rows_per_pass,
         "paths": {
-            k: dict(zip(("feature_render_path", "heads", "kernel_backend"), v, strict=True)) for k, v in PATHS.items()
+            k: dict(
+                zip(("feature_render_path", "heads", "kernel_backend", "tolerance", "kernel_layers"), v, strict=True)
+            )
+            for k, v in PATHS.items()
         },
     }
     tables: list[str] = []
@@ -212,7 +221,7 @@ def main() -> None:
         write()
     if "stages" not in args.skip:
         report["stages"] = {}
-        for name in ("baseline", "fused"):
+        for name in ("baseline", "fused_exact", "fused", "fused_all_layers"):
             configure(model, name)
             with StageTimer(model) as timer:
                 _, total = render(model, camera, sets)
@@ -229,7 +238,7 @@ def main() -> None:
     if "guard" not in args.skip:
         n = len(cameras)
         views = sorted({round(i * (n - 1) / max(args.views - 1, 1)) for i in range(args.views)})
-        compared = ("fused", "reference_triton", "baseline")
+        compared = ("fused", "fused_exact", "fused_all_layers", "fused_all_layers_exact", "fused_tolerance_0.02")
         guard: dict = {"views": views, "bar": {"min": GUARD_MIN, "mean": GUARD_MEAN}, "per_view": []}
         sums: dict = {}
         for i in views:

@@ -14,7 +14,7 @@ from vqff_ns.errors import DependencyError, InputError
 from vqff_ns.fields.hash_encoding import KernelHashEncoding, use_kernel_hash_encodings
 from vqff_ns.kernels import launch
 from vqff_ns.kernels.hashgrid import hash_grid_encode, hash_grid_reference
-from vqff_ns.kernels.heads import composite_tail, gram_quadratic_form
+from vqff_ns.kernels.heads import composite_head, composite_tail, gram_quadratic_form
 
 GRIDS = [  # (levels, min_res, max_res, log2 table size, features): LERF's language grid, nerfacto's, odd ones
     (12, 16, 128, 10, 8),
@@ -254,11 +254,18 @@ def test_composite_tail_is_the_weighted_sum_of_unit_outputs(groups, rays, sample
     )
     gram, gram_bias, bias_sq = out_w.T @ out_w, 2 * out_w.T @ out_b, float(out_b.square().sum())
     sums, totals = _composite_tail_exact(x, weights, out_w, out_b, hidden)
+    h = x.double() if hidden is None else (x.double() @ hidden[0].double() + hidden[1].double()).relu()
+    norms = (h @ out_w.double().T + out_b.double()).norm(dim=-1).view(-1, samples)
+    peaks = (weights.double().repeat(groups, 1) / norms).amax(dim=-1)  # each ray's largest w / |o|
     for backend in ("triton", "torch"):
-        got_sums, got_totals = composite_tail(x, weights, gram, gram_bias, bias_sq, hidden, backend)
+        got_peaks = torch.full((groups * rays,), -1.0)
+        got_sums, got_totals = composite_tail(x, weights, gram, gram_bias, bias_sq, hidden, backend, peaks=got_peaks)
         assert got_sums.dtype == got_totals.dtype == torch.float32
         torch.testing.assert_close(got_sums.double(), sums, rtol=1e-4, atol=1e-4)
         torch.testing.assert_close(got_totals.double(), totals, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(got_peaks.double(), peaks, rtol=1e-5, atol=1e-7)
+        unrequested = composite_tail(x, weights, gram, gram_bias, bias_sq, hidden, backend)
+        assert torch.equal(unrequested[0], got_sums) and torch.equal(unrequested[1], got_totals)
     assert torch.equal(got_totals.view(groups, rays)[:, 1], torch.zeros(groups))
     half = tuple(t.half() for t in hidden) if hidden is not None else None
     got_sums, got_totals = composite_tail(x.half(), weights, gram.half(), gram_bias.half(), bias_sq, half, "triton")
@@ -266,6 +273,51 @@ def test_composite_tail_is_the_weighted_sum_of_unit_outputs(groups, rays, sample
     torch.testing.assert_close(got_sums.double() / scale, sums / scale, rtol=0, atol=2e-2)
     with pytest.raises(InputError, match=r"takes x \[G R K, H\]"):
         composite_tail(x[:-1], weights, gram, gram_bias, bias_sq, hidden, "triton")
+    with pytest.raises(InputError, match=r"peaks \[\d+\] torch.float32 \(want \[G R\] float32\)"):
+        composite_tail(x, weights, gram, gram_bias, bias_sq, hidden, "torch", peaks=torch.zeros(groups * rays + 1))
+
+
+@pytest.mark.parametrize(("groups", "rays", "samples", "layers"), [(3, 11, 24, 2), (2, 7, 5, 1), (1, 3, 130, 3)])
+def test_composite_head_is_the_tail_after_the_first_layers(groups, rays, samples, layers):
+    """Every hidden layer in the kernel (interpreted here) and its torch route against the float64 definition:
+    per group relu(pre + b_g), the hidden layers, then the tail; the peaks; rays not a multiple of a block's, more
+    samples than a block's rows, zero-weight rays; float32 and half inputs."""
+    width = 16
+    g = torch.Generator().manual_seed(groups * 10 + samples)
+    pre = torch.randn(rays * samples, width, generator=g)
+    group_bias = torch.randn(groups, width, generator=g)
+    weights = torch.rand(rays, samples, generator=g) * (torch.rand(rays, samples, generator=g) > 0.2)
+    weights[1] = 0.0
+    out_w, out_b = torch.randn(40, width, generator=g) / width**0.5, torch.randn(40, generator=g)
+    hidden = [
+        (torch.randn(width, width, generator=g) / width**0.5, torch.randn(width, generator=g)) for _ in range(layers)
+    ]
+    gram, gram_bias, bias_sq = out_w.T @ out_w, 2 * out_w.T @ out_b, float(out_b.square().sum())
+    x = (pre.double()[None] + group_bias.double()[:, None]).relu().view(-1, width)
+    for w, b in hidden[:-1]:
+        x = (x @ w.double() + b.double()).relu()
+    sums, totals = _composite_tail_exact(x, weights, out_w, out_b, hidden[-1])
+    for backend in ("triton", "torch"):
+        peaks = torch.empty(groups * rays)
+        got_sums, got_totals = composite_head(
+            pre, group_bias, hidden, weights, gram, gram_bias, bias_sq, backend, peaks=peaks
+        )
+        torch.testing.assert_close(got_sums.double(), sums, rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(got_totals.double(), totals, rtol=1e-5, atol=1e-5)
+        tail_peaks = torch.empty(groups * rays)
+        composite_tail(x.float(), weights, gram, gram_bias, bias_sq, hidden[-1], "torch", peaks=tail_peaks)
+        torch.testing.assert_close(peaks, tail_peaks, rtol=1e-5, atol=1e-7)
+    assert torch.equal(got_totals.view(groups, rays)[:, 1], torch.zeros(groups))
+    half = [(w.half(), b.half()) for w, b in hidden]
+    got_sums, _ = composite_head(
+        pre.half(), group_bias, half, weights, gram.half(), gram_bias.half(), bias_sq, "triton"
+    )
+    scale = sums.abs().amax()
+    torch.testing.assert_close(got_sums.double() / scale, sums / scale, rtol=0, atol=2e-2)
+    with pytest.raises(InputError, match=r"composite_head takes pre \[R K, H\]"):
+        composite_head(pre[:-1], group_bias, hidden, weights, gram, gram_bias, bias_sq, "triton")
+    with pytest.raises(InputError, match="at least one hidden layer"):
+        composite_head(pre, group_bias, [], weights, gram, gram_bias, bias_sq, "triton")
 
 
 @pytest.mark.gpu
@@ -300,6 +352,35 @@ def test_composite_tail_kernel_on_cuda_at_lerf_sizes():
         cosine = torch.nn.functional.cosine_similarity(got_sums.double(), sums, dim=-1)
         assert float(cosine.min()) > 0.9999, backend
         torch.testing.assert_close(got_totals.double(), totals, rtol=2e-3, atol=2e-3)
+
+
+@pytest.mark.gpu
+def test_composite_head_kernel_on_cuda_at_lerf_sizes():
+    """Every hidden layer in the compiled kernel at vqff-lerf's shape (width 256, 24 samples, 3 hidden layers, 3
+    scales) against the float64 definition and the torch route, in float16, with the peaks."""
+    g = torch.Generator().manual_seed(2)
+    pre = (torch.randn(1000 * 24, 256, generator=g) / 2).cuda()
+    group_bias = (torch.randn(3, 256, generator=g) / 4).cuda()
+    weights = (torch.rand(1000, 24, generator=g) ** 4).cuda()
+    out_w, out_b = (torch.randn(512, 256, generator=g) / 16).cuda(), torch.randn(512, generator=g).cuda()
+    hidden = [
+        ((torch.randn(256, 256, generator=g) / 12).cuda(), (torch.randn(256, generator=g) / 4).cuda()) for _ in "abc"
+    ]
+    gram, gram_bias, bias_sq = out_w.T @ out_w, 2 * out_w.T @ out_b, float(out_b.square().sum())
+    x = (pre.double()[None] + group_bias.double()[:, None]).relu().view(-1, 256)
+    for w, b in hidden[:-1]:
+        x = (x @ w.double() + b.double()).relu()
+    sums, totals = _composite_tail_exact(x, weights, out_w, out_b, hidden[-1])
+    half = [(w.half(), b.half()) for w, b in hidden]
+    for backend in ("triton", "torch"):
+        peaks = torch.empty(3 * 1000, device="cuda")
+        got_sums, got_totals = composite_head(
+            pre.half(), group_bias, half, weights, gram.half(), gram_bias.half(), bias_sq, backend, peaks=peaks
+        )
+        cosine = torch.nn.functional.cosine_similarity(got_sums.double(), sums, dim=-1)
+        assert float(cosine.min()) > 0.9999, backend
+        torch.testing.assert_close(got_totals.double(), totals, rtol=2e-3, atol=2e-3)
+        assert bool((peaks > 0).all()) and bool(torch.isfinite(peaks).all())
 
 
 def test_composite_blocks_from_the_environment(monkeypatch):

@@ -18,6 +18,7 @@ import torch.nn.functional as F
 sys.path.insert(0, str(Path(__file__).parent))
 from test_lerf_model import make_camera, tiny_model  # noqa: E402
 
+from vqff_ns.fields.lerf_field import CompositeCounts  # noqa: E402
 from vqff_ns.models.lerf import LanguageSamples  # noqa: E402
 
 SCALES = [0.0, 0.2, 0.5, 0.9, 1.5]
@@ -68,9 +69,11 @@ def composite_by_definition(field, features, weights, scales):
     return torch.stack(out)
 
 
-def test_clip_composite_is_the_composite_of_unit_head_outputs():
+@pytest.mark.parametrize(("kernel_layers", "backend"), [("last", "auto"), ("all", "triton"), ("all", "torch")])
+def test_clip_composite_is_the_composite_of_unit_head_outputs(kernel_layers, backend):
     """The three rewrites (split first layer, norm by the Gram matrix, last layer after compositing) are exact
-    algebra: the definition's maps up to float rounding, in scale groups of any size, with zero-weight rays zero."""
+    algebra: the definition's maps up to float rounding, in scale groups of any size, with zero-weight rays zero;
+    with the last hidden layer or every one inside the composite kernel (interpreted here) or its torch route."""
     torch.manual_seed(0)
     field = tiny_model().language_field
     features = torch.randn(11, 7, field.feature_dim)
@@ -80,7 +83,9 @@ def test_clip_composite_is_the_composite_of_unit_head_outputs():
     with torch.no_grad():
         expected = composite_by_definition(field, features, weights, scales)
         for rows in (1 << 22, 77, 1):
-            got = field.clip_composite(features, weights, scales, max_rows_per_pass=rows)
+            got = field.clip_composite(
+                features, weights, scales, max_rows_per_pass=rows, kernel_backend=backend, kernel_layers=kernel_layers
+            )
             assert got.shape == (len(SCALES), 11, field.clip_dim) and got.dtype == torch.float32
             torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
         assert (got[:, 3] == 0).all()
@@ -98,6 +103,81 @@ def test_clip_composite_keeps_tiny_weights_exact_in_half_precision():
         expected = composite_by_definition(field, features.double().float(), weights, scales)
         half = field.clip_composite(features, weights, scales, compute_dtype=torch.bfloat16)
     assert min_cosine(half, expected) > 0.999
+
+
+def diverse_head(field, seed: int = 0):
+    """The CLIP head re-drawn with unit-variance weights: its embeddings differ from sample to sample (an untrained
+    head's are nearly its bias), so rays can be incoherent."""
+    generator = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for parameter in field.clip_head.parameters():
+            parameter.copy_(torch.randn(parameter.shape, generator=generator) / parameter.shape[-1] ** 0.5)
+    return field
+
+
+@pytest.mark.parametrize("tolerance", [0.005, 0.05])
+@pytest.mark.parametrize(("backend", "kernel_layers"), [("torch", "last"), ("triton", "last"), ("triton", "all")])
+def test_partial_composite_is_within_its_certified_angle(tolerance, backend, kernel_layers):
+    """With a tolerance each ray is rendered from its heaviest samples; every ray and scale stays within
+    asin(tolerance) of the every-sample definition (float32 heads: the bound is the only error), fewer samples go
+    through the head, zero-weight rays stay zero."""
+    torch.manual_seed(3)
+    field = diverse_head(tiny_model().language_field)
+    features = 3 * torch.randn(96, 24, field.feature_dim)
+    sharpness = torch.linspace(0.0, 40.0, 96)[:, None]  # from flat rays to one-surface rays
+    weights = torch.softmax(sharpness * torch.rand(96, 24), dim=-1) * torch.rand(96, 1)
+    weights[::11] = 0.0
+    scales = torch.tensor(SCALES)
+    counts = CompositeCounts()
+    with torch.no_grad():
+        expected = composite_by_definition(field, features, weights, scales)
+        got = field.clip_composite(
+            features, weights, scales, kernel_backend=backend, tolerance=tolerance, counts=counts,
+            kernel_layers=kernel_layers,
+        )  # fmt: skip
+    cosine = F.cosine_similarity(got.double(), expected.double(), dim=-1)[:, weights.sum(-1) > 0]
+    assert float(cosine.min()) >= (1 - tolerance**2) ** 0.5 - 1e-6
+    assert float(cosine.min()) < 1 - 1e-9  # something was left out
+    assert 0 < counts.head_samples < 96 * 24 * 0.8
+    assert (got[:, ::11] == 0).all()
+
+
+def test_partial_composite_renders_incoherent_rays_again():
+    """Rays whose two heaviest samples point nearly opposite ways have a short kept sum, so the weight left out
+    could turn them: they fail the certificate and are rendered again from every sample (then they equal the
+    definition), while coherent rays keep their partial render."""
+    torch.manual_seed(4)
+    field = diverse_head(tiny_model().language_field, seed=1)
+    pool = 3 * torch.randn(400, field.feature_dim)
+    with torch.no_grad():
+        unit = field.clip(pool, torch.full((400, 1), 0.5))
+    similarity = unit @ unit.T
+    a, b = divmod(int(similarity.argmin()), 400)
+    assert float(similarity[a, b]) < -0.15
+    rays = 16
+    features = 3 * torch.randn(rays, 24, field.feature_dim)
+    # 22 light samples: the 16 heaviest leave out 8 x 4.5e-4 = 0.0036 of weight, within 0.8 x 0.005 of the kept
+    # weight (~1), so every ray is rendered from 16 samples; the certificate needs 0.0036 <= 0.005 |S'|.
+    weights = torch.full((rays, 24), 4.5e-4)
+    weights[:, 0], weights[:, 1] = 0.5, 0.49
+    features[:8, 0], features[:8, 1] = pool[a], pool[b]  # incoherent rays
+    features[8:, 0] = features[8:, 1] = pool[a]  # coherent ones
+    counts = CompositeCounts()
+    with torch.no_grad():
+        expected = composite_by_definition(field, features, weights, torch.tensor([0.5]))
+        got = field.clip_composite(features, weights, torch.tensor([0.5]), tolerance=0.005, counts=counts)
+    assert counts.rendered_again == 8
+    assert counts.head_samples == 16 * 16 + 8 * 24  # every ray from its 16 heaviest, the incoherent again from 24
+    torch.testing.assert_close(got[:, :8], expected[:, :8], rtol=1e-5, atol=1e-6)
+    assert min_cosine(got[:, 8:], expected[:, 8:]) >= (1 - 0.005**2) ** 0.5 - 1e-6
+
+
+def test_partial_composite_checks_its_tolerance():
+    field = tiny_model().language_field
+    features, weights = torch.randn(2, 3, field.feature_dim), torch.rand(2, 3)
+    for bad in (-0.1, 1.0):
+        with pytest.raises(ValueError, match=r"tolerance must be in \[0, 1\)"):
+            field.clip_composite(features, weights, torch.tensor(SCALES), tolerance=bad)
 
 
 def test_dino_composite_is_the_weighted_mean_of_the_head():
@@ -128,8 +208,9 @@ def test_fused_equals_the_reference_over_chunks_and_scale_groups():
         model.config.eval_num_rays_per_chunk = chunk  # (peaked draws its weights per chunk size)
         reference, ref_stats = render(model, "reference")
         assert ref_stats["path"] == "reference" and ref_stats["rays"] == 18 * 24
-        fused, stats = render(model, "fused", feature_head_rows_per_pass=rows)
+        fused, stats = render(model, "fused", feature_head_rows_per_pass=rows, feature_render_tolerance=0.0)
         assert stats["path"] == "fused" and stats["language_samples"] == ref_stats["language_samples"]
+        assert stats["clip_head_samples"] == stats["language_samples"] and stats["clip_rays_rendered_again"] == 0
         torch.testing.assert_close(fused["clip"], reference["clip"], rtol=1e-5, atol=2e-6)
         torch.testing.assert_close(fused["dino"], reference["dino"], rtol=1e-5, atol=2e-6)
     # Rays of zero weight render as the reference does (zero vectors), not as NaN.
@@ -150,6 +231,8 @@ def test_render_path_settings_are_checked_and_auto_is_the_reference_on_the_cpu()
     for key, value, message in (
         ("feature_render_path", "fast", "feature_render_path must be auto, fused or reference, got 'fast'"),
         ("feature_head_rows_per_pass", 0, "feature_head_rows_per_pass must be >= 1"),
+        ("feature_head_kernel_layers", "some", "feature_head_kernel_layers must be all or last, got 'some'"),
+        ("feature_render_tolerance", 1.0, r"feature_render_tolerance must be in \[0, 1\) \(0: every sample\), got 1.0"),
     ):
         fresh = tiny_model()
         setattr(fresh.config, key, value)

@@ -15,6 +15,7 @@ and :meth:`VQFFLanguageField.dino_composite` are the export's exact rewrites of 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Literal
 
 import torch
@@ -26,10 +27,15 @@ from nerfstudio.field_components.spatial_distortions import SpatialDistortion
 from torch import Tensor, nn
 
 from vqff_ns.fields.hash_encoding import KernelHashEncoding, use_kernel_hash_encodings
-from vqff_ns.kernels.heads import composite_tail
+from vqff_ns.kernels.heads import composite_head, composite_tail
 from vqff_ns.kernels.launch import KernelBackend
 
 Implementation = Literal["auto", "tcnn", "torch"]
+KernelLayers = Literal["all", "last"]
+"""The hidden layers of the CLIP composite inside its kernel: all (:func:`vqff_ns.kernels.heads.composite_head`: the
+first layer's per-sample products in, no activation of a (sample, scale) row goes to memory) or the last
+(:func:`vqff_ns.kernels.heads.composite_tail`: the first layers as matmuls that write their activations). The same
+arithmetic; the torch backend runs the same layers either way."""
 
 
 def tcnn_available() -> bool:
@@ -167,6 +173,9 @@ class VQFFLanguageField(nn.Module):
         compute_dtype: torch.dtype = torch.float32,
         max_rows_per_pass: int = 1 << 22,
         kernel_backend: KernelBackend = "auto",
+        tolerance: float = 0.0,
+        counts: CompositeCounts | None = None,
+        kernel_layers: KernelLayers = "last",
     ) -> Float[Tensor, "M R D"]:
         """LERF's CLIP render of R rays of K samples at M scales, ``normalize(sum_k w_k normalize(head(f_k, s)))``,
         by three exact rewrites (a test compares it with :meth:`clip` composited per scale):
@@ -189,13 +198,32 @@ class VQFFLanguageField(nn.Module):
         them and reads them twice (the Gram norms, a half-precision ``bmm``). Heads that do not expose their layers
         (tiny-cuda-nn) composite :meth:`clip` per scale instead.
 
+        ``tolerance`` > 0 renders each ray from its heaviest samples only, with a certified bound. A ray's render is
+        ``S = sum_k w_k u_k`` (unit ``u_k``) normalized; leaving out samples of total weight ``d`` moves ``S`` by at
+        most ``d``, so the angle between the render of the kept samples ``S'`` and the every-sample render is at most
+        ``asin(d / |S'|)``. Each ray takes the fewest heaviest samples from :data:`PARTIAL_SAMPLE_COUNTS` whose
+        left-out weight is at most ``tolerance * PARTIAL_MARGIN`` times their own (``|S'|`` is at most that, and is
+        known only after the head has run), rays with the same count are rendered together, and every ray with
+        ``d > tolerance * |S'|`` at some scale is rendered again from all its samples. So every ray's embedding is
+        within ``asin(tolerance)`` of the every-sample render at every scale (0.005: cosine >= 0.9999875), in the
+        same precision. 0: every sample (the exact rewrite).
+
+        Args:
+            kernel_layers: which hidden layers run inside the composite kernel (:data:`KernelLayers`).
+            counts: if given, receives how many (ray, sample) pairs went through the head and how many rays were
+                rendered again (:class:`CompositeCounts`; counting the latter syncs with the GPU once per call).
+
         Returns:
             [M, R, D] unit embeddings (zero for rays of zero weight), float32.
         """
+        if not 0.0 <= tolerance < 1.0:
+            raise ValueError(f"tolerance must be in [0, 1), got {tolerance}")
         num_rays, num_samples = weights.shape
         scales = scales.to(device=features.device, dtype=torch.float32)
         layers = self._plain_layers(self.clip_head)
         if layers is None:
+            if counts is not None:
+                counts.head_samples += num_rays * num_samples
             return torch.stack(
                 [
                     _normalized(
@@ -204,46 +232,63 @@ class VQFFLanguageField(nn.Module):
                     for s in scales.tolist()
                 ]
             )
-        first, hidden, last = layers[0], layers[1:-1], layers[-1]
-        width = first.out_features
-        flat = features.reshape(num_rays * num_samples, self.feature_dim).to(compute_dtype)
-        first_weight = first.weight[:, : self.feature_dim].to(compute_dtype).T  # [F, H]
-        # The first layer's bias at each scale: b + s w_s (the scale is the layer's last input).
-        first_bias = (first.bias.float()[None] + scales[:, None] * first.weight[:, self.feature_dim].float()).to(
-            compute_dtype
-        )  # [M, H]
-        hidden_weights = [(layer.weight.to(compute_dtype), layer.bias.to(compute_dtype)) for layer in hidden]
-        out_weight, out_bias = last.weight.float(), last.bias.float()
-        half = compute_dtype in (torch.float16, torch.bfloat16)
-        # The last layer per ray and scale: float16 tensor cores for 16-bit heads (a fifth of the composite's time
-        # in float32 on an H100), float32 otherwise.
-        out_dtype = torch.float16 if half else torch.float32
-        out_weight_t = out_weight.T.to(out_dtype)
-        gram = (out_weight.T @ out_weight).to(compute_dtype)  # [H, H], symmetric
-        gram_bias = (2.0 * out_weight.T @ out_bias).to(compute_dtype)
-        bias_sq = out_bias.square().sum()  # a tensor: no host sync
-        # On CUDA the composite kernel takes 16-bit activations: float32 heads (no autocast) take the torch route.
-        tail_backend = kernel_backend if half or not features.is_cuda else "torch"
-        rendered = features.new_empty(scales.shape[0], num_rays, self.clip_dim, dtype=torch.float32)
-        group = max(1, max_rows_per_pass // max(flat.shape[0], 1))
-        for m0 in range(0, scales.shape[0], group):
-            m1 = min(m0 + group, scales.shape[0])
-            x = flat.new_empty(m1 - m0, flat.shape[0], width)
-            for i in range(m1 - m0):  # the per-sample part of the first layer, with each scale's bias and the ReLU
-                _linear_relu(flat, first_weight, first_bias[m0 + i], out=x[i])
-            x = x.view(-1, width)
-            for weight, bias in hidden_weights[:-1]:
-                x = _linear_relu(x, weight.T, bias)
-            # The last hidden layer, the norms and the weighted sum: one Triton kernel, or the torch route.
-            last_hidden = (hidden_weights[-1][0].T, hidden_weights[-1][1]) if hidden_weights else None
-            summed, totals = composite_tail(x, weights, gram, gram_bias, bias_sq, last_hidden, tail_backend)
-            # Divided by the ray's total (the final normalization cancels a positive scale): the input is then a
-            # convex combination of 16-bit activations, so it cannot overflow float16; zero-weight rays stay zero.
-            totals = totals.view(-1, 1).float()
-            inverse = 1.0 / totals.clamp_min(1e-30)
-            bias = (out_bias[None] * (totals * inverse)).to(out_dtype)
-            out = torch.addmm(bias, (summed.float() * inverse).to(out_dtype), out_weight_t).float()
-            rendered[m0:m1] = _normalized(out).view(m1 - m0, num_rays, self.clip_dim)
+        head = _CompositeHead(
+            layers, self.feature_dim, scales, compute_dtype, features.is_cuda, kernel_backend, kernel_layers
+        )
+        if tolerance == 0.0 or num_samples == 1:
+            if counts is not None:
+                counts.head_samples += num_rays * num_samples
+            return head.render(features, weights, max_rows_per_pass)[0]
+        return self._clip_composite_partial(features, weights, head, max_rows_per_pass, tolerance, counts)
+
+    def _clip_composite_partial(
+        self,
+        features: Float[Tensor, "R K F"],
+        weights: Float[Tensor, "R K"],
+        head: _CompositeHead,
+        max_rows_per_pass: int,
+        tolerance: float,
+        counts: CompositeCounts | None,
+    ) -> Float[Tensor, "M R D"]:
+        """:meth:`clip_composite` with ``tolerance`` > 0: each ray from its heaviest samples, certified."""
+        num_rays, num_samples = weights.shape
+        sorted_weights, order = weights.float().sort(dim=-1, descending=True)
+        kept = sorted_weights.cumsum(dim=-1)  # [R, K]: the weight of the k + 1 heaviest samples
+        total = kept[:, -1]
+        # The fewest heaviest samples whose left-out weight is at most tolerance * margin times their own.
+        needed = (kept * (1.0 + tolerance * PARTIAL_MARGIN) < total[:, None]).sum(dim=-1) + 1
+        sizes = [k for k in PARTIAL_SAMPLE_COUNTS if k < num_samples] + [num_samples]
+        bounds = torch.tensor(sizes, device=weights.device)
+        tier = torch.where(total > 0, torch.searchsorted(bounds, needed) + 1, 0)  # 0: zero weight, rendered zero
+        # Rays grouped by tier: one stable sort and one count (a single host sync).
+        by_tier = torch.sort(tier, stable=True)[1]
+        per_tier = torch.bincount(tier, minlength=len(sizes) + 1).tolist()
+        rendered = features.new_zeros(head.num_scales, num_rays, head.out_dim, dtype=torch.float32)
+        again = torch.zeros(num_rays, dtype=torch.bool, device=weights.device)
+        samples_used = 0
+        start = per_tier[0]
+        for size, n in zip(sizes, per_tier[1:], strict=True):
+            rays = by_tier[start : start + n]
+            start += n
+            if n == 0:
+                continue
+            if size == num_samples:  # the rays that need (almost) every sample: rendered with the rest below
+                again[rays] = True
+                continue
+            columns = order[rays, :size]
+            maps, lengths = head.render(
+                features[rays[:, None], columns], sorted_weights[rays, :size], max_rows_per_pass, lengths=True
+            )
+            rendered[:, rays] = maps
+            samples_used += n * size
+            left_out = total[rays] - kept[rays, size - 1]
+            again[rays] = left_out > tolerance * lengths.amin(dim=0)
+        rays = again.nonzero()[:, 0]  # a host sync
+        if len(rays):
+            rendered[:, rays] = head.render(features[rays], weights[rays], max_rows_per_pass)[0]
+        if counts is not None:
+            counts.head_samples += samples_used + len(rays) * num_samples
+            counts.rendered_again += len(rays)
         return rendered
 
     def dino_composite(self, features: Float[Tensor, "R K F"], weights: Float[Tensor, "R K"]) -> Float[Tensor, "R C"]:
@@ -285,6 +330,107 @@ class VQFFLanguageField(nn.Module):
             raise ValueError("this language field has no DINO head (it was trained without DINO)")
         out = self.dino_head(features.reshape(-1, self.feature_dim)).float()
         return out.view(*features.shape[:-1], self.dino_dim)
+
+
+PARTIAL_SAMPLE_COUNTS: tuple[int, ...] = (1, 2, 3, 4, 6, 8, 12, 16)
+"""Sample counts a ray of :meth:`VQFFLanguageField.clip_composite` with a tolerance is rendered from (its heaviest;
+beyond the last, every sample)."""
+PARTIAL_MARGIN = 0.8
+"""The share of the tolerance a ray's sample count is chosen for: the rendered length ``|S'|`` is at most the kept
+weight, and is known only after the head has run (a smaller margin: more samples, fewer rays rendered again)."""
+
+
+@dataclass
+class CompositeCounts:
+    """What :meth:`VQFFLanguageField.clip_composite` computed, summed over calls."""
+
+    head_samples: int = 0
+    """(ray, sample) pairs through the CLIP head (each at every scale)."""
+    rendered_again: int = 0
+    """Rays rendered again from every sample (their partial render missed the tolerance)."""
+
+
+class _CompositeHead:
+    """A plain CLIP head's layers prepared for :meth:`VQFFLanguageField.clip_composite` at M scales: the first
+    layer's per-scale biases, the hidden layers in the compute dtype, the last layer's Gram matrix; ``kernel_layers``
+    picks the composite kernel (:data:`KernelLayers`)."""
+
+    def __init__(
+        self,
+        layers: nn.ModuleList,
+        feature_dim: int,
+        scales: Float[Tensor, " M"],
+        compute_dtype: torch.dtype,
+        on_cuda: bool,
+        kernel_backend: KernelBackend,
+        kernel_layers: KernelLayers,
+    ) -> None:
+        first, hidden, last = layers[0], layers[1:-1], layers[-1]
+        self.feature_dim, self.width, self.compute_dtype = feature_dim, first.out_features, compute_dtype
+        self.num_scales, self.out_dim = scales.shape[0], last.out_features
+        self.first_weight = first.weight[:, :feature_dim].to(compute_dtype).T  # [F, H]
+        # The first layer's bias at each scale: b + s w_s (the scale is the layer's last input).
+        self.first_bias = (first.bias.float()[None] + scales[:, None] * first.weight[:, feature_dim].float()).to(
+            compute_dtype
+        )  # [M, H]
+        self.hidden = [(layer.weight.to(compute_dtype), layer.bias.to(compute_dtype)) for layer in hidden]
+        self.out_bias = last.bias.float()
+        out_weight = last.weight.float()
+        half = compute_dtype in (torch.float16, torch.bfloat16)
+        # The last layer per ray and scale: float16 tensor cores for 16-bit heads (a fifth of the composite's time
+        # in float32 on an H100), float32 otherwise.
+        self.out_dtype = torch.float16 if half else torch.float32
+        self.out_weight_t = out_weight.T.to(self.out_dtype)
+        self.gram = (out_weight.T @ out_weight).to(compute_dtype)  # [H, H], symmetric
+        self.gram_bias = (2.0 * out_weight.T @ self.out_bias).to(compute_dtype)
+        self.bias_sq = self.out_bias.square().sum()  # a tensor: no host sync
+        # On CUDA the composite kernel takes 16-bit activations: float32 heads (no autocast) take the torch route.
+        self.tail_backend = kernel_backend if half or not on_cuda else "torch"
+        self.fuse_all_layers = kernel_layers == "all" and bool(self.hidden)
+
+    def render(
+        self, features: Float[Tensor, "R K F"], weights: Float[Tensor, "R K"], max_rows_per_pass: int, lengths=False
+    ) -> tuple[Float[Tensor, "M R D"], Float[Tensor, "M R"] | None]:
+        """Unit embeddings of R rays of K samples at every scale and, with ``lengths``, each one's length before
+        the normalization, ``|sum_k w_k u_k|``."""
+        num_rays, num_samples = weights.shape
+        flat = features.reshape(num_rays * num_samples, self.feature_dim).to(self.compute_dtype)
+        rendered = flat.new_empty(self.num_scales, num_rays, self.out_dim, dtype=torch.float32)
+        norms = flat.new_empty(self.num_scales, num_rays, dtype=torch.float32) if lengths else None
+        group = max(1, max_rows_per_pass // max(flat.shape[0], 1))
+        # Every hidden layer in the composite kernel: the first layer's per-sample products, once for all scales.
+        pre = flat @ self.first_weight if self.fuse_all_layers else None
+        for m0 in range(0, self.num_scales, group):
+            m1 = min(m0 + group, self.num_scales)
+            peaks = flat.new_empty((m1 - m0) * num_rays, dtype=torch.float32) if lengths else None
+            if pre is not None:
+                summed, totals = composite_head(
+                    pre, self.first_bias[m0:m1], [(w.T, b) for w, b in self.hidden], weights, self.gram,
+                    self.gram_bias, self.bias_sq, self.tail_backend, peaks=peaks,
+                )  # fmt: skip
+            else:
+                x = flat.new_empty(m1 - m0, flat.shape[0], self.width)
+                for i in range(m1 - m0):  # the per-sample part of the first layer, with each scale's bias, the ReLU
+                    _linear_relu(flat, self.first_weight, self.first_bias[m0 + i], out=x[i])
+                x = x.view(-1, self.width)
+                for weight, bias in self.hidden[:-1]:
+                    x = _linear_relu(x, weight.T, bias)
+                # The last hidden layer, the norms and the weighted sum: one Triton kernel, or the torch route.
+                last_hidden = (self.hidden[-1][0].T, self.hidden[-1][1]) if self.hidden else None
+                summed, totals = composite_tail(
+                    x, weights, self.gram, self.gram_bias, self.bias_sq, last_hidden, self.tail_backend, peaks=peaks
+                )
+            # Divided by the ray's total (the final normalization cancels a positive scale): the input is then a
+            # convex combination of 16-bit activations, so it cannot overflow float16; zero-weight rays stay zero.
+            totals = totals.view(-1, 1).float()
+            inverse = 1.0 / totals.clamp_min(1e-30)
+            bias = (self.out_bias[None] * (totals * inverse)).to(self.out_dtype)
+            out = torch.addmm(bias, (summed.float() * inverse).to(self.out_dtype), self.out_weight_t).float()
+            rendered[m0:m1] = _normalized(out).view(m1 - m0, num_rays, self.out_dim)
+            if norms is not None:
+                # out = sum_k w_k u_k / sum_k (w_k / |o_k|), and sum_k w_k / |o_k| = totals * peaks.
+                norms[m0:m1] = (out.norm(dim=-1) * totals[:, 0] * peaks).view(m1 - m0, num_rays)
+        return rendered, norms
 
 
 def _normalized(x: Float[Tensor, "*bs D"]) -> Float[Tensor, "*bs D"]:

@@ -8,7 +8,7 @@ hidden layer, those norms and each ray's weighted sum of the unit outputs' input
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -80,6 +80,7 @@ def composite_tail_reference(
     gram_bias: Float[Tensor, " H"],
     bias_sq: float | Tensor,
     hidden: tuple[Tensor, Tensor] | None = None,
+    peaks: Float[Tensor, " G"] | None = None,
 ) -> tuple[Float[Tensor, "G H"], Float[Tensor, " G"]]:
     """:func:`composite_tail` in torch: the last hidden layer as one matmul with its bias and ReLU in the epilogue,
     the norms by :func:`gram_quadratic_form_reference`, the weighted sums as a ``bmm`` in ``x``'s dtype (the rescaled
@@ -91,7 +92,10 @@ def composite_tail_reference(
     squared = gram_quadratic_form_reference(x, gram, gram_bias) + bias_sq
     norms = squared.clamp_min(1e-24).sqrt().view(groups, num_rays, samples)
     a = weights[None].float() / norms
-    a = (a / a.amax(dim=-1, keepdim=True).clamp_min(1e-30)).view(-1, samples)
+    peak = a.amax(dim=-1, keepdim=True)
+    if peaks is not None:
+        peaks.copy_(peak.view(-1))
+    a = (a / peak.clamp_min(1e-30)).view(-1, samples)
     sums = torch.bmm(a.view(-1, 1, samples).to(x.dtype), x.view(-1, samples, x.shape[1])).view(-1, x.shape[1])
     return sums.float(), a.sum(dim=-1)
 
@@ -105,6 +109,7 @@ def composite_tail(
     hidden: tuple[Tensor, Tensor] | None = None,
     backend: KernelBackend = "auto",
     blocks: Sequence[tuple[int, int, int]] | None = None,
+    peaks: Float[Tensor, " G"] | None = None,
 ) -> tuple[Float[Tensor, "G H"], Float[Tensor, " G"]]:
     """The CLIP composite's tail in one pass over the activations (``VQFFLanguageField.clip_composite``): for rows
     ``x`` = G groups (scales) x R rays x K samples of hidden activations, optionally the last hidden layer
@@ -125,6 +130,8 @@ def composite_tail(
         blocks: (rows, warps, stages) launch configurations on CUDA, tried in order until one fits the GPU's shared
             memory (default: ``VQFF_COMPOSITE_BLOCKS`` if set, e.g. ``128,8,2;64,4,2``, else
             :data:`COMPOSITE_BLOCKS`; a fixed list, so a GPU gives the same bits every run).
+        peaks: if given, a [G R] float32 tensor that receives each ray's largest ``w / norm`` (the divisor of its
+            weights: ``sum_k w_k / norm_k = totals * peaks``).
 
     Returns:
         sums [G R, H] and totals [G R], float32.
@@ -138,17 +145,19 @@ def composite_tail(
         or gram.shape != (width, width)
         or gram_bias.shape != (width,)
         or (hidden is not None and (hidden[0].shape != (width, width) or hidden[1].shape != (width,)))
+        or (peaks is not None and (peaks.shape != (x.shape[0] // samples,) or peaks.dtype != torch.float32))
     ):
         raise InputError(
             f"composite_tail takes x [G R K, H] for weights [R, K], gram [H, H], gram_bias [H] and hidden ([H, H], "
             f"[H]) or None, got {list(x.shape)}, {list(weights.shape)}, {list(gram.shape)}, {list(gram_bias.shape)}"
             + ("" if hidden is None else f", {list(hidden[0].shape)}, {list(hidden[1].shape)}")
+            + ("" if peaks is None else f" and peaks {list(peaks.shape)} {peaks.dtype} (want [G R] float32)")
         )
     half = x.dtype in (torch.float16, torch.bfloat16)
     same = all(t.dtype == x.dtype for t in (gram, *(hidden or ())))
     supported = width >= 16 and not width & (width - 1) and same and (half or not x.is_cuda)
     if not use_triton(backend, x.device) or (backend == "auto" and not supported):
-        return composite_tail_reference(x, weights, gram, gram_bias, bias_sq, hidden)
+        return composite_tail_reference(x, weights, gram, gram_bias, bias_sq, hidden, peaks)
     if not supported:
         raise InputError(
             "the Triton composite kernel takes a power-of-two width >= 16, every matrix in x's dtype and (on CUDA) "
@@ -164,19 +173,145 @@ def composite_tail(
     hidden_t, hidden_bias = (t.contiguous() for t in hidden) if hidden is not None else (gram, gram_bias)
     bias_sq = torch.as_tensor(bias_sq, dtype=torch.float32, device=x.device).reshape(1)
     kernel = compiled(heads_triton.composite_tail_kernel, x.device)
-    candidates = list(blocks or _blocks_from_environment() or COMPOSITE_BLOCKS) if x.is_cuda else [(128, 0, 0)]
+
+    def launch(block_rows: int, rays_per_block: int, block_rays: int, extra: dict) -> None:
+        kernel[(-(-groups_rays // rays_per_block),)](
+            x, hidden_t, hidden_bias, gram, gram_bias, weights, sums, totals, totals if peaks is None else peaks,
+            bias_sq, groups_rays, num_rays, width=width, samples=samples, rays_per_block=rays_per_block,
+            block_rays=block_rays, block_rows=block_rows, block_k=min(64, width), has_hidden=hidden is not None,
+            has_peaks=peaks is not None, **extra,
+        )  # fmt: skip
+
+    _launch_by_rays(launch, samples, x.device, blocks)
+    return sums, totals
+
+
+def composite_head_reference(
+    pre: Float[Tensor, "N H"],
+    group_bias: Float[Tensor, "G H"],
+    hidden: Sequence[tuple[Tensor, Tensor]],
+    weights: Float[Tensor, "R K"],
+    gram: Float[Tensor, "H H"],
+    gram_bias: Float[Tensor, " H"],
+    bias_sq: float | Tensor,
+    peaks: Float[Tensor, " G"] | None = None,
+) -> tuple[Float[Tensor, "G H"], Float[Tensor, " G"]]:
+    """:func:`composite_head` in torch: each group's first activations ``relu(pre + b_g)`` (the sum in float32,
+    rounded to ``pre``'s dtype), the hidden layers but the last as matmuls with their bias and ReLU in the epilogue,
+    then :func:`composite_tail_reference` with the last."""
+    x = (pre.float()[None] + group_bias.float()[:, None]).relu_().to(pre.dtype).view(-1, pre.shape[1])
+    for weight_t, bias in hidden[:-1]:
+        x = torch._addmm_activation(bias, x, weight_t)
+    return composite_tail_reference(x, weights, gram, gram_bias, bias_sq, hidden[-1] if hidden else None, peaks)
+
+
+def composite_head(
+    pre: Float[Tensor, "N H"],
+    group_bias: Float[Tensor, "G H"],
+    hidden: Sequence[tuple[Tensor, Tensor]],
+    weights: Float[Tensor, "R K"],
+    gram: Float[Tensor, "H H"],
+    gram_bias: Float[Tensor, " H"],
+    bias_sq: float | Tensor,
+    backend: KernelBackend = "auto",
+    blocks: Sequence[tuple[int, int, int]] | None = None,
+    peaks: Float[Tensor, " G"] | None = None,
+) -> tuple[Float[Tensor, "G H"], Float[Tensor, " G"]]:
+    """The CLIP composite from the first layer's products on (``VQFFLanguageField.clip_composite``): for
+    ``pre`` = the first layer's per-sample products ``W_f f`` of R rays x K samples (rows ordered (ray, sample)),
+    shared by G groups (scales) that each add their bias ``b_g`` before the first ReLU, the hidden layers
+    ``h = relu(h W^T + b)``, each row's output norm, the weights ``a = w / norm`` over their largest entry per ray,
+    and per ray and group ``sum_k a_k h_k`` and ``sum_k a_k``: :func:`composite_tail` with every hidden layer fused.
+
+    The Triton kernel keeps every activation in registers: per (sample, scale) nothing goes to memory (the torch
+    route writes each layer's activations and reads them back); each program reads the layers' weights (from L2).
+
+    Args:
+        pre: [R K, H] first-layer products (float16/bfloat16 on CUDA).
+        group_bias: [G, H] each group's first-layer bias (any float dtype; added in float32).
+        hidden: the hidden layers after the first, each (W^T [H, H], b [H]) in ``pre``'s dtype (at least one).
+        weights, gram, gram_bias, bias_sq, backend, blocks, peaks: as :func:`composite_tail`.
+
+    Returns:
+        sums [G R, H] and totals [G R] (group-major), float32.
+    """
+    num_rays, samples = weights.shape
+    width = pre.shape[1] if pre.ndim == 2 else -1
+    groups = group_bias.shape[0] if group_bias.ndim == 2 else -1
+    if (
+        pre.ndim != 2
+        or pre.shape[0] != num_rays * samples
+        or num_rays * samples == 0
+        or group_bias.shape[1:] != (width,)
+        or not hidden
+        or any(w.shape != (width, width) or b.shape != (width,) for w, b in hidden)
+        or gram.shape != (width, width)
+        or gram_bias.shape != (width,)
+        or (peaks is not None and (peaks.shape != (groups * num_rays,) or peaks.dtype != torch.float32))
+    ):
+        raise InputError(
+            f"composite_head takes pre [R K, H] for weights [R, K], group_bias [G, H], at least one hidden layer "
+            f"([H, H], [H]), gram [H, H], gram_bias [H] and peaks [G R] float32 or None, got {list(pre.shape)}, "
+            f"{list(weights.shape)}, {list(group_bias.shape)}, {[(list(w.shape), list(b.shape)) for w, b in hidden]}, "
+            f"{list(gram.shape)}, {list(gram_bias.shape)}" + ("" if peaks is None else f", {list(peaks.shape)}")
+        )
+    half = pre.dtype in (torch.float16, torch.bfloat16)
+    same = all(t.dtype == pre.dtype for t in (gram, *(t for layer in hidden for t in layer)))
+    supported = width >= 16 and not width & (width - 1) and same and (half or not pre.is_cuda)
+    if not use_triton(backend, pre.device) or (backend == "auto" and not supported):
+        return composite_head_reference(pre, group_bias, hidden, weights, gram, gram_bias, bias_sq, peaks)
+    if not supported:
+        raise InputError(
+            "the Triton composite-head kernel takes a power-of-two width >= 16, every matrix in pre's dtype and (on "
+            f"CUDA) 16-bit inputs, got width {width}, {pre.dtype}; use the torch backend"
+        )
+    from vqff_ns.kernels import heads_triton
+
+    sums = torch.empty(groups * num_rays, width, dtype=torch.float32, device=pre.device)
+    totals = torch.empty(groups * num_rays, dtype=torch.float32, device=pre.device)
+    pre, gram, gram_bias = pre.contiguous(), gram.contiguous(), gram_bias.contiguous()
+    group_bias = group_bias.float().contiguous()
+    hidden_t = torch.stack([w for w, _ in hidden]).contiguous()
+    hidden_bias = torch.stack([b for _, b in hidden]).contiguous()
+    weights = weights.float().contiguous()
+    bias_sq = torch.as_tensor(bias_sq, dtype=torch.float32, device=pre.device).reshape(1)
+    kernel = compiled(heads_triton.composite_head_kernel, pre.device)
+
+    def launch(block_rows: int, rays_per_block: int, block_rays: int, extra: dict) -> None:
+        kernel[(-(-num_rays // rays_per_block), groups)](
+            pre, group_bias, hidden_t, hidden_bias, gram, gram_bias, weights, sums, totals,
+            totals if peaks is None else peaks, bias_sq, num_rays, width=width, samples=samples,
+            num_hidden=len(hidden), rays_per_block=rays_per_block, block_rays=block_rays, block_rows=block_rows,
+            has_peaks=peaks is not None, **extra,
+        )  # fmt: skip
+
+    if groups:
+        _launch_by_rays(launch, samples, pre.device, blocks)
+    return sums, totals
+
+
+def _launch_by_rays(
+    launch: Callable[[int, int, int, dict], None],
+    samples: int,
+    device: torch.device,
+    blocks: Sequence[tuple[int, int, int]] | None,
+) -> None:
+    """Launches a kernel of whole rays per program with the first launch configuration (rows, warps, stages) that
+    fits the GPU's shared memory: ``launch(block_rows, rays_per_block, block_rays, options)``."""
+    on_cuda = torch.device(device).type == "cuda"
+    candidates = list(blocks or _blocks_from_environment() or COMPOSITE_BLOCKS) if on_cuda else [(128, 0, 0)]
     for index, (block_rows, warps, stages) in enumerate(candidates):
         block_rows = max(block_rows, 1 << (samples - 1).bit_length())
         rays_per_block = block_rows // samples
-        extra = {"num_warps": warps, "num_stages": stages} if x.is_cuda else {}
+        extra = {"num_warps": warps, "num_stages": stages} if on_cuda else {}
         try:
-            kernel[(-(-groups_rays // rays_per_block),)](
-                x, hidden_t, hidden_bias, gram, gram_bias, weights, sums, totals, bias_sq, groups_rays,
-                num_rays, width=width, samples=samples, rays_per_block=rays_per_block,
-                block_rays=max(16, 1 << (rays_per_block - 1).bit_length()), block_rows=block_rows,
-                block_k=min(64, width), has_hidden=hidden is not None, **extra, **launch_options(x.device, exact=False),
-            )  # fmt: skip
-            return sums, totals
+            launch(
+                block_rows,
+                rays_per_block,
+                max(16, 1 << (rays_per_block - 1).bit_length()),
+                {**extra, **launch_options(device, exact=False)},
+            )
+            return
         except Exception as error:  # too large for this GPU's shared memory: the next configuration
             if type(error).__name__ != "OutOfResources" or index == len(candidates) - 1:
                 raise

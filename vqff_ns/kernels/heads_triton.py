@@ -43,6 +43,7 @@ def composite_tail_kernel(
     weights_ptr,
     sums_ptr,
     totals_ptr,
+    peaks_ptr,
     bias_sq_ptr,
     num_rays,
     rays_per_group,
@@ -53,10 +54,11 @@ def composite_tail_kernel(
     block_rows: tl.constexpr,
     block_k: tl.constexpr,
     has_hidden: tl.constexpr,
+    has_peaks: tl.constexpr,
 ):
     """``rays_per_block`` whole rays (``samples`` rows each) per program: the last hidden layer (``has_hidden``),
     each row's norm ``sqrt(h . (G h + g) + |c|^2)``, ``a = w / norm`` divided by its largest entry per ray, and per
-    ray ``sum_k a_k h_k`` and ``sum_k a_k`` (float32)."""
+    ray ``sum_k a_k h_k`` and ``sum_k a_k`` (float32); with ``has_peaks`` each ray's largest ``w / norm`` too."""
     first_ray = tl.program_id(0).to(tl.int64) * rays_per_block
     local = tl.arange(0, block_rows)
     ray_of_row = local // samples
@@ -86,9 +88,73 @@ def composite_tail_kernel(
     # are one product A h on the tensor cores, in h's dtype with float32 accumulation (the torch route's bmm).
     ray_ids = tl.arange(0, block_rays)
     mine = tl.where(ray_of_row[None, :] == ray_ids[:, None], a[None, :], 0.0)
-    mine = mine / tl.maximum(tl.reduce(mine, 1, _elementwise_max), 1e-30)[:, None]
+    peak = tl.reduce(mine, 1, _elementwise_max)
+    mine = mine / tl.maximum(peak, 1e-30)[:, None]
     sums = tl.dot(mine.to(h.dtype), h)
     out_ray = first_ray + ray_ids
     keep = (ray_ids < rays_per_block) & (out_ray < num_rays)
+    if has_peaks:
+        tl.store(peaks_ptr + out_ray, peak, mask=keep)
     tl.store(sums_ptr + out_ray[:, None] * width + cols[None, :], sums, mask=keep[:, None])
     tl.store(totals_ptr + out_ray, tl.reduce(mine, 1, _sum_combine), mask=keep)
+
+
+def composite_head_kernel(
+    pre_ptr,
+    group_bias_ptr,
+    hidden_t_ptr,
+    hidden_bias_ptr,
+    gram_ptr,
+    gram_bias_ptr,
+    weights_ptr,
+    sums_ptr,
+    totals_ptr,
+    peaks_ptr,
+    bias_sq_ptr,
+    num_rays,
+    width: tl.constexpr,
+    samples: tl.constexpr,
+    num_hidden: tl.constexpr,
+    rays_per_block: tl.constexpr,
+    block_rays: tl.constexpr,
+    block_rows: tl.constexpr,
+    has_peaks: tl.constexpr,
+):
+    """Program (ray block, group): ``rays_per_block`` whole rays of the per-sample first-layer products ``pre``
+    (shared by the groups), the group's bias and the ReLU, ``num_hidden`` hidden layers, each row's norm
+    ``sqrt(h . (G h + g) + |c|^2)``, ``a = w / norm`` over its largest entry per ray, and per ray ``sum_k a_k h_k``
+    and ``sum_k a_k`` (float32; with ``has_peaks`` the largest ``w / norm``). Every activation stays in registers."""
+    group = tl.program_id(1).to(tl.int64)
+    first_ray = tl.program_id(0).to(tl.int64) * rays_per_block
+    local = tl.arange(0, block_rows)
+    ray_of_row = local // samples
+    ray = first_ray + ray_of_row
+    valid = (local < rays_per_block * samples) & (ray < num_rays)
+    rows = first_ray * samples + local
+    cols = tl.arange(0, width)
+    x = tl.load(pre_ptr + rows[:, None] * width + cols[None, :], mask=valid[:, None], other=0.0).to(tl.float32)
+    x += tl.load(group_bias_ptr + group * width + cols).to(tl.float32)[None, :]
+    h = tl.maximum(x, 0.0).to(pre_ptr.dtype.element_ty)
+    for layer in tl.static_range(num_hidden):
+        w = tl.load(hidden_t_ptr + layer * width * width + cols[:, None] * width + cols[None, :])
+        acc = tl.dot(h, w) + tl.load(hidden_bias_ptr + layer * width + cols).to(tl.float32)[None, :]
+        h = tl.maximum(acc, 0.0).to(pre_ptr.dtype.element_ty)
+    gh = tl.dot(h, tl.load(gram_ptr + cols[:, None] * width + cols[None, :]))
+    gh += tl.load(gram_bias_ptr + cols).to(tl.float32)[None, :]
+    squared = tl.reduce(gh * h.to(tl.float32), 1, _sum_combine) + tl.load(bias_sq_ptr)
+    norms = tl.sqrt(tl.maximum(squared, 1e-24))
+    sample = local - ray_of_row * samples
+    w = tl.load(weights_ptr + ray * samples + sample, mask=valid, other=0.0).to(tl.float32)
+    a = tl.where(valid, w / norms, 0.0)
+    ray_ids = tl.arange(0, block_rays)
+    mine = tl.where(ray_of_row[None, :] == ray_ids[:, None], a[None, :], 0.0)
+    peak = tl.reduce(mine, 1, _elementwise_max)
+    mine = mine / tl.maximum(peak, 1e-30)[:, None]
+    sums = tl.dot(mine.to(h.dtype), h)
+    out_ray = first_ray + ray_ids
+    keep = (ray_ids < rays_per_block) & (out_ray < num_rays)
+    out = group * num_rays + out_ray
+    tl.store(sums_ptr + out[:, None] * width + cols[None, :], sums, mask=keep[:, None])
+    tl.store(totals_ptr + out, tl.reduce(mine, 1, _sum_combine), mask=keep)
+    if has_peaks:
+        tl.store(peaks_ptr + out, peak, mask=keep)

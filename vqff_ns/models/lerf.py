@@ -96,6 +96,15 @@ class VQFFLerfModelConfig(NerfactoModelConfig):
     one batched computation, compositing before the last linear layer, float32 norms and composites); reference: the
     heads once per scale on every language sample, as get_outputs does; auto: fused on CUDA, reference on the CPU
     (whose exports then stay byte-identical to the reference's)."""
+    feature_render_tolerance: float = 0.005
+    """fused path: each ray's CLIP head runs on its heaviest samples only, as many as keep its embedding within
+    asin(tolerance) of the every-sample render at every scale, a bound certified per ray after the head has run (rays
+    that miss it are rendered again from every sample; VQFFLanguageField.clip_composite). 0.005: cosine >= 0.9999875
+    to the every-sample render; 0: every sample. The reference path always renders every sample."""
+    feature_head_kernel_layers: Literal["all", "last"] = "last"
+    """fused path with Triton: the CLIP head's hidden layers inside the composite kernel, all (every activation of a
+    (sample, scale) row stays in registers) or the last (the others as cuBLAS matmuls that write their activations);
+    the same arithmetic (VQFFLanguageField.clip_composite)."""
     feature_head_rows_per_pass: int = 1 << 22
     """fused path: at most this many (sample, scale) rows go through the CLIP head at once (bounds memory: about
     1.5 kB of activations per row in float16); the scales are split into groups to stay below it."""

@@ -19,6 +19,7 @@ from jaxtyping import Float
 from nerfstudio.cameras.cameras import Cameras
 from torch import Tensor
 
+from vqff_ns.fields.lerf_field import CompositeCounts
 from vqff_ns.models.protocol import FeatureRender
 
 
@@ -29,19 +30,24 @@ class FeatureRenderStats:
         self.path, self.precision, self.kernel_backend = path, precision, kernel_backend
         self.rays = 0
         self.language_samples = 0
+        self.clip = CompositeCounts()
 
     def add(self, weights: Float[Tensor, "R K 1"]) -> None:
         self.rays += weights.shape[0]
         self.language_samples += weights.shape[0] * weights.shape[1]
 
     def summary(self) -> dict[str, float | int | str]:
-        return {
+        summary: dict[str, float | int | str] = {
             "path": self.path,
             "heads_precision": self.precision,
             "kernel_backend": self.kernel_backend,
             "rays": self.rays,
             "language_samples": self.language_samples,
         }
+        if self.path == "fused":
+            summary["clip_head_samples"] = self.clip.head_samples
+            summary["clip_rays_rendered_again"] = self.clip.rendered_again
+        return summary
 
 
 class LerfFeatureRendering:
@@ -163,7 +169,7 @@ class LerfFeatureRendering:
                 stats.add(samples.weights)
                 features = self.language_field.encode(samples.positions)
                 if fused:
-                    for feature, maps in self._render_language_fused(features, samples.weights, plan).items():
+                    for feature, maps in self._render_language_fused(features, samples.weights, plan, stats).items():
                         out[feature][:, start:end] = maps.to(out[feature])
                     continue
                 with self._heads_autocast():
@@ -220,6 +226,14 @@ class LerfFeatureRendering:
         path = self.config.feature_render_path
         if path not in ("auto", "fused", "reference"):
             raise ValueError(f"feature_render_path must be auto, fused or reference, got {path!r}")
+        if not 0.0 <= self.config.feature_render_tolerance < 1.0:
+            raise ValueError(
+                f"feature_render_tolerance must be in [0, 1) (0: every sample), got {self.config.feature_render_tolerance}"
+            )
+        if self.config.feature_head_kernel_layers not in ("all", "last"):
+            raise ValueError(
+                f"feature_head_kernel_layers must be all or last, got {self.config.feature_head_kernel_layers!r}"
+            )
         if self.config.feature_head_rows_per_pass < 1:
             raise ValueError(f"feature_head_rows_per_pass must be >= 1, got {self.config.feature_head_rows_per_pass}")
         if path == "auto":
@@ -227,11 +241,16 @@ class LerfFeatureRendering:
         return path
 
     def _render_language_fused(
-        self, features: Float[Tensor, "R K F"], weights: Float[Tensor, "R K 1"], plan: Mapping[str, list[float]]
+        self,
+        features: Float[Tensor, "R K F"],
+        weights: Float[Tensor, "R K 1"],
+        plan: Mapping[str, list[float]],
+        stats: FeatureRenderStats,
     ) -> dict[str, Float[Tensor, "M R D"]]:
         """The sets of ``plan`` for one chunk of rays by the heads' exact rewrites: CLIP by
         :meth:`VQFFLanguageField.clip_composite` (hidden layers in the heads' precision, norms and composites in
-        float32), DINO by :meth:`VQFFLanguageField.dino_composite` (float32)."""
+        float32; each ray from its heaviest samples within ``config.feature_render_tolerance``), DINO by
+        :meth:`VQFFLanguageField.dino_composite` (float32, every sample)."""
         precision = self.feature_heads_precision()
         compute_dtype = torch.float32 if precision == "float32" else getattr(torch, precision)
         maps: dict[str, Tensor] = {}
@@ -246,5 +265,8 @@ class LerfFeatureRendering:
                     compute_dtype=compute_dtype,
                     max_rows_per_pass=self.config.feature_head_rows_per_pass,
                     kernel_backend=self.config.kernel_backend,
+                    tolerance=self.config.feature_render_tolerance,
+                    counts=stats.clip,
+                    kernel_layers=self.config.feature_head_kernel_layers,
                 )
         return maps
