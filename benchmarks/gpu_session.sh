@@ -88,7 +88,7 @@ speed)
         --render-frames 4 --feature-render-paths ${EXPORT_PATHS:-reference:torch fused:triton} --presets paper \
         --work-dir /tmp/export_lerf --output "$OUT/export_lerf_gpu.json" --quiet 2>"$OUT/export_lerf.log" | tail -6
     timeout "${PRESETS_TIMEOUT_S:-70}" python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 \
-        --render-frames 1 --repeats 1 --feature-render-paths fused:triton --presets lossless \
+        --render-frames 1 --repeats 1 --feature-render-paths ${LOSSLESS_PATHS:-fused:triton} --presets lossless \
         --work-dir /tmp/export_lossless --output "$OUT/export_lossless_gpu.json" --quiet 2>"$OUT/export_lossless.log" \
         | tail -4
     (cd "$OUT" && tar cf logs.tar ./*.log ./*.txt && rm -f ./*.log ./*.txt)
