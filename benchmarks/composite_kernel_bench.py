@@ -1,11 +1,18 @@
-"""The CLIP composite's tail on a GPU (issue 25): the torch route (last hidden layer as a cuBLAS matmul, the Gram
-norms kernel, a half-precision bmm) against ``vqff_ns.kernels.heads.composite_tail`` at each launch configuration,
-on one pass of vqff-lerf's export render (5 scales x 32768 rays x 24 samples x 256 wide, float16), with each
-result's min cosine to the float64 definition on a subset of rays.
+"""The CLIP composite's kernels on a GPU (issue 25), on one pass of vqff-lerf's export render (5 scales x 32768 rays x
+24 samples x 256 wide, float16):
+
+- the tail: the torch route (last hidden layer as a cuBLAS matmul, the Gram norms kernel, a half-precision bmm)
+  against ``vqff_ns.kernels.heads.composite_tail`` at each launch configuration, with each result's min cosine to the
+  float64 definition on a subset of rays;
+- the whole head (the first layer's bias and ReLU per scale, 3 hidden layers, norms, weighted sums): the layered
+  route ``clip_composite`` takes with ``kernel_layers="last"`` (cuBLAS matmuls, then composite_tail) against
+  ``composite_head`` (every hidden layer in the kernel) at each launch configuration, with TFLOP/s and each one's
+  min cosine to the layered route.
 
     python benchmarks/composite_kernel_bench.py --output out/composite_kernel_bench.json
 
-Prints ``BEST=rows,warps,stages`` last (the fastest configuration that ran), for ``VQFF_COMPOSITE_BLOCKS``.
+Prints ``BEST=rows,warps,stages`` (the fastest tail configuration that ran, for ``VQFF_COMPOSITE_BLOCKS``) and
+``BEST_HEAD=rows,warps,stages`` (for ``VQFF_COMPOSITE_HEAD_BLOCKS``).
 """
 
 from __future__ import annotations
@@ -16,7 +23,7 @@ from pathlib import Path
 
 import torch
 
-from vqff_ns.kernels.heads import composite_tail, gram_quadratic_form
+from vqff_ns.kernels.heads import composite_head, composite_tail, gram_quadratic_form
 
 CONFIGS = [(128, 8, 2), (128, 8, 1), (128, 4, 2), (64, 4, 2), (64, 8, 2), (64, 4, 3), (32, 4, 2)]
 
@@ -105,8 +112,67 @@ def main() -> None:
     args.output.parent.mkdir(parents=True, exist_ok=True)
     args.output.write_text(json.dumps(report, indent=2))
     print(json.dumps(report["runs"][0]))
+    tail_blocks = [best[0]] if best is not None else None
     if best is not None:
-        print("BEST=" + ",".join(map(str, best[0])))
+        print("BEST=" + ",".join(map(str, best[0])), flush=True)
+    best_head = bench_head(args, report, tail_blocks, gram, gram_bias, bias_sq)
+    args.output.write_text(json.dumps(report, indent=2))
+    if best_head is not None:
+        print("BEST_HEAD=" + ",".join(map(str, best_head)))
+
+
+def bench_head(args, report: dict, tail_blocks, gram, gram_bias, bias_sq):
+    """The whole head both ways (see the module's docstring); returns the fastest composite_head configuration."""
+    g = torch.Generator(device="cuda").manual_seed(1)
+    dev, w, rays, samples = "cuda", args.width, args.rays, args.samples
+    features = torch.randn(rays * samples, 192, generator=g, device=dev).half()
+    first_t = (torch.randn(192, w, generator=g, device=dev) / 192**0.5).half()
+    group_bias = (torch.randn(args.groups, w, generator=g, device=dev) / 4).half()
+    hidden = [
+        (
+            (torch.randn(w, w, generator=g, device=dev) / w**0.5).half(),
+            (torch.randn(w, generator=g, device=dev) / 4).half(),
+        )
+        for _ in range(3)
+    ]  # (W^T, b)
+    weights = torch.rand(rays, samples, generator=g, device=dev) ** 4
+    rows = args.groups * rays * samples
+    flop = rows * 2 * w * w * (len(hidden) + 1) + rays * samples * 2 * 192 * w  # hidden layers + Gram, first layer once
+
+    def layered():
+        x = torch.empty(args.groups, rays * samples, w, dtype=torch.half, device=dev)
+        for i in range(args.groups):
+            torch._addmm_activation(group_bias[i], features, first_t, out=x[i])
+        x = x.view(-1, w)
+        for weight_t, bias in hidden[:-1]:
+            x = torch._addmm_activation(bias, x, weight_t)
+        return composite_tail(x, weights, gram, gram_bias, bias_sq, hidden[-1], "triton", blocks=tail_blocks)
+
+    def fused(config):
+        pre = features @ first_t
+        return composite_head(pre, group_bias, hidden, weights, gram, gram_bias, bias_sq, "triton", blocks=[config])
+
+    reference, _ = layered()
+    runs = [{"route": "layered (cuBLAS layers + composite_tail)", "ms": time_ms(layered, args.repeats)}]
+    runs[0]["tflops"] = flop / runs[0]["ms"] / 1e9
+    print(json.dumps(runs[0]), flush=True)
+    best = None
+    for config in CONFIGS:
+        entry = {"route": "composite_head", "config": config}
+        try:
+            sums, _ = fused(config)
+            cosine = torch.nn.functional.cosine_similarity(sums.double(), reference.double(), dim=-1)
+            entry["min_cosine_to_layered"] = float(cosine[reference.norm(dim=-1) > 0].min())
+            entry["ms"] = time_ms(lambda c=config: fused(c), args.repeats)
+            entry["tflops"] = flop / entry["ms"] / 1e9
+            if best is None or entry["ms"] < best[1]:
+                best = (config, entry["ms"])
+        except Exception as error:  # a configuration this GPU cannot run
+            entry["error"] = f"{type(error).__name__}: {str(error)[:200]}"
+        runs.append(entry)
+        print(json.dumps(entry), flush=True)
+    report["head"] = {"flop_per_pass": flop, "runs": runs}
+    return None if best is None else best[0]
 
 
 if __name__ == "__main__":

@@ -62,10 +62,13 @@ speed)
         >"$OUT/kernel_tests.log" 2>&1; tail -3 "$OUT/kernel_tests.log"; }
     # The composite kernel's launch configurations timed on this GPU; the fastest is used for the rest of the stage.
     if [ -z "${SKIP_COMPOSITE_BENCH:-}" ]; then
-        best=$(timeout 120 python3 benchmarks/composite_kernel_bench.py --output "$OUT/composite_kernel_bench.json" \
-            2>"$OUT/composite_bench.log" | tee -a "$OUT/composite_bench.log" | grep '^BEST=' | cut -d= -f2)
-        grep -h '"route"' "$OUT/composite_bench.log" | cut -c1-160
+        timeout "${COMPOSITE_BENCH_TIMEOUT_S:-150}" python3 benchmarks/composite_kernel_bench.py \
+            --output "$OUT/composite_kernel_bench.json" 2>"$OUT/composite_bench.log" >"$OUT/composite_bench_stdout.log"
+        grep -h '"route"' "$OUT/composite_bench_stdout.log" | cut -c1-200
+        best=$(grep '^BEST=' "$OUT/composite_bench_stdout.log" | cut -d= -f2)
+        best_head=$(grep '^BEST_HEAD=' "$OUT/composite_bench_stdout.log" | cut -d= -f2)
         [ -n "$best" ] && export VQFF_COMPOSITE_BLOCKS="$best" && echo "VQFF_COMPOSITE_BLOCKS=$best"
+        [ -n "$best_head" ] && export VQFF_COMPOSITE_HEAD_BLOCKS="$best_head" && echo "VQFF_COMPOSITE_HEAD_BLOCKS=$best_head"
     fi
     for backend in ${SPEED_BACKENDS:-torch triton}; do
         timeout "${TRAIN_TIMEOUT_S:-170}" python3 benchmarks/lerf_benchmark.py --preset gpu --device cuda --skip-naive \

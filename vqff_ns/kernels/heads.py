@@ -230,7 +230,9 @@ def composite_head(
         pre: [R K, H] first-layer products (float16/bfloat16 on CUDA).
         group_bias: [G, H] each group's first-layer bias (any float dtype; added in float32).
         hidden: the hidden layers after the first, each (W^T [H, H], b [H]) in ``pre``'s dtype (at least one).
-        weights, gram, gram_bias, bias_sq, backend, blocks, peaks: as :func:`composite_tail`.
+        weights, gram, gram_bias, bias_sq, backend, peaks: as :func:`composite_tail`.
+        blocks: as :func:`composite_tail`'s (default: ``VQFF_COMPOSITE_HEAD_BLOCKS`` if set, else
+            :data:`COMPOSITE_BLOCKS`).
 
     Returns:
         sums [G R, H] and totals [G R] (group-major), float32.
@@ -286,7 +288,7 @@ def composite_head(
         )  # fmt: skip
 
     if groups:
-        _launch_by_rays(launch, samples, pre.device, blocks)
+        _launch_by_rays(launch, samples, pre.device, blocks, "VQFF_COMPOSITE_HEAD_BLOCKS")
     return sums, totals
 
 
@@ -295,11 +297,13 @@ def _launch_by_rays(
     samples: int,
     device: torch.device,
     blocks: Sequence[tuple[int, int, int]] | None,
+    variable: str = "VQFF_COMPOSITE_BLOCKS",
 ) -> None:
     """Launches a kernel of whole rays per program with the first launch configuration (rows, warps, stages) that
-    fits the GPU's shared memory: ``launch(block_rows, rays_per_block, block_rays, options)``."""
+    fits the GPU's shared memory: ``launch(block_rows, rays_per_block, block_rays, options)``; the configurations are
+    ``blocks``, else the environment's ``variable``, else :data:`COMPOSITE_BLOCKS`."""
     on_cuda = torch.device(device).type == "cuda"
-    candidates = list(blocks or _blocks_from_environment() or COMPOSITE_BLOCKS) if on_cuda else [(128, 0, 0)]
+    candidates = list(blocks or _blocks_from_environment(variable) or COMPOSITE_BLOCKS) if on_cuda else [(128, 0, 0)]
     for index, (block_rows, warps, stages) in enumerate(candidates):
         block_rows = max(block_rows, 1 << (samples - 1).bit_length())
         rays_per_block = block_rows // samples
@@ -323,9 +327,10 @@ COMPOSITE_BLOCKS: tuple[tuple[int, int, int], ...] = ((128, 8, 2), (64, 4, 2))
 more shared memory than the GPU has (``OutOfResources``) falls back to the next."""
 
 
-def _blocks_from_environment() -> list[tuple[int, int, int]] | None:
-    """``VQFF_COMPOSITE_BLOCKS`` (``rows,warps,stages`` separated by ``;``), for tuning on a new GPU; None if unset."""
-    text = os.environ.get("VQFF_COMPOSITE_BLOCKS", "").strip()
+def _blocks_from_environment(name: str = "VQFF_COMPOSITE_BLOCKS") -> list[tuple[int, int, int]] | None:
+    """The environment variable ``name`` (``rows,warps,stages`` separated by ``;``), for tuning on a new GPU; None if
+    unset."""
+    text = os.environ.get(name, "").strip()
     if not text:
         return None
     try:
@@ -334,7 +339,7 @@ def _blocks_from_environment() -> list[tuple[int, int, int]] | None:
         blocks = []
     if not blocks or any(len(b) != 3 or min(b) < 1 or b[0] & (b[0] - 1) for b in blocks):
         raise InputError(
-            f"VQFF_COMPOSITE_BLOCKS={text!r}: give rows,warps,stages (rows a power of two) separated by ';', "
+            f"{name}={text!r}: give rows,warps,stages (rows a power of two) separated by ';', "
             "e.g. 128,8,2;64,4,2"
         )
     return blocks
