@@ -34,12 +34,12 @@ PATHS = {  # name -> (feature_render_path, heads autocast, kernel_backend, toler
     "baseline": ("reference", "float16", "torch", 0.0, "last"),
     "reference_triton": ("reference", "float16", "triton", 0.0, "last"),
     "fused_torch": ("fused", "float16", "torch", 0.0, "last"),
-    "fused_exact": ("fused", "float16", "triton", 0.0, "last"),
-    "fused": ("fused", "float16", "triton", 0.005, "last"),
-    "fused_all_layers": ("fused", "float16", "triton", 0.005, "all"),
-    "fused_all_layers_exact": ("fused", "float16", "triton", 0.0, "all"),
+    "fused": ("fused", "float16", "triton", 0.0, "last"),
+    "fused_all_layers": ("fused", "float16", "triton", 0.0, "all"),
+    "fused_partial": ("fused", "float16", "triton", 0.005, "last"),
+    "fused_all_layers_partial": ("fused", "float16", "triton", 0.005, "all"),
     "fused_tolerance_0.02": ("fused", "float16", "triton", 0.02, "last"),
-    "fused_bfloat16": ("fused", "bfloat16", "triton", 0.005, "last"),
+    "fused_bfloat16": ("fused", "bfloat16", "triton", 0.0, "last"),
     "reference_float32": ("reference", "off", "torch", 0.0, "last"),
 }
 GUARD_MIN, GUARD_MEAN = 0.9999, 0.99999
@@ -221,7 +221,7 @@ def main() -> None:
         write()
     if "stages" not in args.skip:
         report["stages"] = {}
-        for name in ("baseline", "fused_exact", "fused", "fused_all_layers"):
+        for name in ("baseline", "fused", "fused_all_layers", "fused_partial"):
             configure(model, name)
             with StageTimer(model) as timer:
                 _, total = render(model, camera, sets)
@@ -238,7 +238,7 @@ def main() -> None:
     if "guard" not in args.skip:
         n = len(cameras)
         views = sorted({round(i * (n - 1) / max(args.views - 1, 1)) for i in range(args.views)})
-        compared = ("fused", "fused_exact", "fused_all_layers", "fused_all_layers_exact", "fused_tolerance_0.02")
+        compared = ("fused", "fused_all_layers", "fused_partial", "fused_all_layers_partial", "fused_tolerance_0.02")
         guard: dict = {"views": views, "bar": {"min": GUARD_MIN, "mean": GUARD_MEAN}, "per_view": []}
         sums: dict = {}
         for i in views:

@@ -339,7 +339,6 @@ def _blocks_from_environment(name: str = "VQFF_COMPOSITE_BLOCKS") -> list[tuple[
         blocks = []
     if not blocks or any(len(b) != 3 or min(b) < 1 or b[0] & (b[0] - 1) for b in blocks):
         raise InputError(
-            f"{name}={text!r}: give rows,warps,stages (rows a power of two) separated by ';', "
-            "e.g. 128,8,2;64,4,2"
+            f"{name}={text!r}: give rows,warps,stages (rows a power of two) separated by ';', e.g. 128,8,2;64,4,2"
         )
     return blocks

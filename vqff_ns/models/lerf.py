@@ -96,11 +96,13 @@ class VQFFLerfModelConfig(NerfactoModelConfig):
     one batched computation, compositing before the last linear layer, float32 norms and composites); reference: the
     heads once per scale on every language sample, as get_outputs does; auto: fused on CUDA, reference on the CPU
     (whose exports then stay byte-identical to the reference's)."""
-    feature_render_tolerance: float = 0.005
-    """fused path: each ray's CLIP head runs on its heaviest samples only, as many as keep its embedding within
+    feature_render_tolerance: float = 0.0
+    """fused path: > 0 runs each ray's CLIP head on its heaviest samples only, as many as keep its embedding within
     asin(tolerance) of the every-sample render at every scale, a bound certified per ray after the head has run (rays
     that miss it are rendered again from every sample; VQFFLanguageField.clip_composite). 0.005: cosine >= 0.9999875
-    to the every-sample render; 0: every sample. The reference path always renders every sample."""
+    to the every-sample render. It saves what a field's weights allow: nerfacto's proposal sampling spreads a ray's
+    weight over its near-surface samples (on the synthetic scenes 4% of the head at 0.005, docs/benchmarks.md). 0
+    (default): every sample, the exact rewrite. The reference path always renders every sample."""
     feature_head_kernel_layers: Literal["all", "last"] = "last"
     """fused path with Triton: the CLIP head's hidden layers inside the composite kernel, all (every activation of a
     (sample, scale) row stays in registers) or the last (the others as cuBLAS matmuls that write their activations);
