@@ -110,7 +110,7 @@ def summarize_render_stats(per_view: list[dict]) -> dict:
         "language_samples": sum(v["language_samples"] for v in per_view),
         **{
             key: sum(v[key] for v in per_view)
-            for key in ("clip_head_samples", "clip_rays_rendered_again")
+            for key in ("clip_head_samples", "clip_rays_every_sample", "clip_rays_rendered_again")
             if key in per_view[0]
         },
     }

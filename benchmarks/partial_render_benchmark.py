@@ -6,7 +6,8 @@ only, and renders a ray again from every sample where the weight left out could 
 each run given (``--load-config``, e.g. the same scene trained for different numbers of iterations), on ``--views``
 views spread over the training split, against the exact fused render (t = 0) of the same view:
 
-  * the fraction of (ray, sample) pairs that went through the CLIP head and of rays rendered again;
+  * the fraction of (ray, sample) pairs that went through the CLIP head, of rays rendered from every sample at once
+    (their weight too spread) and of rays rendered again (their certificate failed);
   * the min and mean cosine over every pixel and scale (the bound: cos(asin(t)));
   * ms per view of both (best of ``--repeats``; on the CPU the torch backend).
 
@@ -93,6 +94,7 @@ def main() -> None:
                     {
                         "ms": 1e3 * best,
                         "head_sample_fraction": stats["clip_head_samples"] / stats["language_samples"],
+                        "every_sample_fraction": stats["clip_rays_every_sample"] / stats["rays"],
                         "rendered_again_fraction": stats["clip_rays_rendered_again"] / stats["rays"],
                         "min_cosine": float(cosine.min()),
                         "mean_cosine": float(cosine.mean()),
@@ -104,6 +106,7 @@ def main() -> None:
                 "bound_cosine": (1 - t * t) ** 0.5,
                 "ms_per_view": sum(r["ms"] for r in per_view) / len(per_view),
                 "head_sample_fraction": sum(r["head_sample_fraction"] for r in per_view) / len(per_view),
+                "every_sample_fraction": sum(r["every_sample_fraction"] for r in per_view) / len(per_view),
                 "rendered_again_fraction": sum(r["rendered_again_fraction"] for r in per_view) / len(per_view),
                 "min_cosine": min(r["min_cosine"] for r in per_view),
                 "mean_cosine": sum(r["mean_cosine"] for r in per_view) / len(per_view),

@@ -166,7 +166,7 @@ def test_partial_composite_renders_incoherent_rays_again():
     with torch.no_grad():
         expected = composite_by_definition(field, features, weights, torch.tensor([0.5]))
         got = field.clip_composite(features, weights, torch.tensor([0.5]), tolerance=0.005, counts=counts)
-    assert counts.rendered_again == 8
+    assert counts.rendered_again == 8 and counts.every_sample_rays == 0
     assert counts.head_samples == 16 * 16 + 8 * 24  # every ray from its 16 heaviest, the incoherent again from 24
     torch.testing.assert_close(got[:, :8], expected[:, :8], rtol=1e-5, atol=1e-6)
     assert min_cosine(got[:, 8:], expected[:, 8:]) >= (1 - 0.005**2) ** 0.5 - 1e-6

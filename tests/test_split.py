@@ -77,6 +77,27 @@ def test_finer_labels_split_on_the_feature_grid():
     assert s == 2 and len(np.unique(out[:, :6])) == 1 and len(np.unique(out[:, 6:])) == 1 and out[0, 0] != out[0, 6]
 
 
+def test_the_sorted_segment_sums_of_cuda_equal_the_cpu_index_add(monkeypatch):
+    """On CUDA the split sums superpixels by the local stage's sorted segment sums (the one-hot matmul it replaces
+    cost 0.25 s per lossless frame); both ways give the same sums (empty segments zero) and the same split."""
+    from vqff_ns.quantize import split
+
+    g = torch.Generator().manual_seed(0)
+    rows, seg = torch.randn(500, 7, generator=g), torch.randint(0, 40, (500,), generator=g)
+    seg[seg == 3] = 4  # segment 3 is empty
+    by_index_add = split._segment_sum(rows, seg, 41, sorted_sums=False)
+    by_sorted = split._segment_sum(rows, seg, 41, sorted_sums=True)
+    torch.testing.assert_close(by_sorted, by_index_add, rtol=1e-6, atol=1e-6)
+    assert torch.equal(by_sorted[3], torch.zeros(7)) and torch.equal(by_sorted[40], torch.zeros(7))
+    labels = np.repeat(np.repeat(np.arange(12, dtype=np.int32).reshape(3, 4), 6, axis=0), 6, axis=1)  # 18x24
+    features = {"clip": torch.randn(2, 18, 24, 8, generator=g), "dino": torch.randn(1, 18, 24, 5, generator=g)}
+    expected = split_superpixels(labels, 12, features, fraction=0.5)
+    original = split._segment_sum
+    monkeypatch.setattr(split, "_segment_sum", lambda r, s_, n: original(r, s_, n, sorted_sums=True))
+    got = split_superpixels(labels, 12, features, fraction=0.5)
+    assert got[1] == expected[1] > 12 and np.array_equal(got[0], expected[0])
+
+
 def test_off_returns_the_partition_itself():
     labels = np.zeros((4, 6), dtype=np.int32)
     config = QUANTIZER_PRESETS["lossless"]

@@ -265,7 +265,7 @@ class VQFFLanguageField(nn.Module):
         per_tier = torch.bincount(tier, minlength=len(sizes) + 1).tolist()
         rendered = features.new_zeros(head.num_scales, num_rays, head.out_dim, dtype=torch.float32)
         again = torch.zeros(num_rays, dtype=torch.bool, device=weights.device)
-        samples_used = 0
+        samples_used = every_sample = 0
         start = per_tier[0]
         for size, n in zip(sizes, per_tier[1:], strict=True):
             rays = by_tier[start : start + n]
@@ -274,6 +274,7 @@ class VQFFLanguageField(nn.Module):
                 continue
             if size == num_samples:  # the rays that need (almost) every sample: rendered with the rest below
                 again[rays] = True
+                every_sample += n
                 continue
             columns = order[rays, :size]
             maps, lengths = head.render(
@@ -288,7 +289,8 @@ class VQFFLanguageField(nn.Module):
             rendered[:, rays] = head.render(features[rays], weights[rays], max_rows_per_pass)[0]
         if counts is not None:
             counts.head_samples += samples_used + len(rays) * num_samples
-            counts.rendered_again += len(rays)
+            counts.every_sample_rays += every_sample
+            counts.rendered_again += len(rays) - every_sample
         return rendered
 
     def dino_composite(self, features: Float[Tensor, "R K F"], weights: Float[Tensor, "R K"]) -> Float[Tensor, "R C"]:
@@ -346,6 +348,8 @@ class CompositeCounts:
 
     head_samples: int = 0
     """(ray, sample) pairs through the CLIP head (each at every scale)."""
+    every_sample_rays: int = 0
+    """Rays rendered from every sample at once (their weight is spread too far for fewer)."""
     rendered_again: int = 0
     """Rays rendered again from every sample (their partial render missed the tolerance)."""
 

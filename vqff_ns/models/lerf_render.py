@@ -46,6 +46,7 @@ class FeatureRenderStats:
         }
         if self.path == "fused":
             summary["clip_head_samples"] = self.clip.head_samples
+            summary["clip_rays_every_sample"] = self.clip.every_sample_rays
             summary["clip_rays_rendered_again"] = self.clip.rendered_again
         return summary
 

@@ -22,7 +22,13 @@ from numpy import ndarray
 from torch import Tensor
 
 from vqff_ns.quantize.config import QuantizerConfig
-from vqff_ns.quantize.local import SuperpixelWeights, nearest_cells, normalize, superpixel_feature_weights
+from vqff_ns.quantize.local import (
+    SuperpixelWeights,
+    nearest_cells,
+    normalize,
+    sorted_segment_sums,
+    superpixel_feature_weights,
+)
 
 SPLIT_ITERATIONS = 3
 """Lloyd iterations of each superpixel's 2-means after its farthest-pair seeding."""
@@ -53,14 +59,15 @@ def _maps(features: dict[str, Float[Tensor, "M h w D"]]) -> Iterator[Tensor]:
             yield normalize(feat[i].reshape(h * w, d).float())
 
 
-def _segment_sum(rows: Float[Tensor, "U D"], seg: Int[Tensor, " U"], segments: int) -> Float[Tensor, "S D"]:
-    """Per segment, the sum of its rows: ``index_add_`` on the CPU; on CUDA a one-hot matmul (no float atomics: the
-    same bits every run, as the local stage's deterministic sums)."""
-    if rows.device.type == "cuda":
-        onehot = torch.zeros(segments, rows.shape[0], dtype=rows.dtype, device=rows.device)
-        onehot[seg, torch.arange(rows.shape[0], device=rows.device)] = 1.0
-        return onehot @ rows
-    return torch.zeros(segments, rows.shape[1], dtype=rows.dtype).index_add_(0, seg, rows)
+def _segment_sum(
+    rows: Float[Tensor, "U D"], seg: Int[Tensor, " U"], segments: int, sorted_sums: bool | None = None
+) -> Float[Tensor, "S D"]:
+    """Per segment, the sum of its rows: ``index_add_`` on the CPU; on CUDA (``sorted_sums`` None: by device) the
+    local stage's sorted segment sums (no float atomics: the same bits every run). A dense one-hot matmul here cost
+    the lossless export 0.25 s per 240x320 frame on an H200 (a 2048 x 76,800 one-hot per map and scale)."""
+    if rows.device.type == "cuda" if sorted_sums is None else sorted_sums:
+        return sorted_segment_sums(rows[None], segments, seg)[0]
+    return torch.zeros(segments, rows.shape[1], dtype=rows.dtype, device=rows.device).index_add_(0, seg, rows)
 
 
 def superpixel_variance(
