@@ -393,7 +393,11 @@ class _CompositeHead:
         self.fuse_all_layers = kernel_layers == "all" and bool(self.hidden)
 
     def render(
-        self, features: Float[Tensor, "R K F"], weights: Float[Tensor, "R K"], max_rows_per_pass: int, lengths=False
+        self,
+        features: Float[Tensor, "R K F"],
+        weights: Float[Tensor, "R K"],
+        max_rows_per_pass: int,
+        lengths: bool = False,
     ) -> tuple[Float[Tensor, "M R D"], Float[Tensor, "M R"] | None]:
         """Unit embeddings of R rays of K samples at every scale and, with ``lengths``, each one's length before
         the normalization, ``|sum_k w_k u_k|``."""
