@@ -1,7 +1,10 @@
-"""The Triton hash-grid kernel against nerfstudio's torch HashEncoding, forward and backward, on the CPU.
+"""The Triton kernels against their references on the CPU: the hash-grid encoding against nerfstudio's torch
+HashEncoding (forward and backward), the CLIP composite's kernels (Gram norms, composite_tail, composite_head) against
+float64 definitions.
 
 Triton kernels run on CPU tensors through Triton's interpreter (vqff_ns.kernels.launch), so these tests prove the
-kernels CI ships; the GPU only times them (benchmarks/lerf_speed_benchmark.py).
+kernels CI ships; the gpu-marked twins run them compiled, and the GPU times them (``benchmarks/gpu_session.sh speed``:
+``composite_kernel_bench.py``, ``lerf_benchmark.py``, ``lerf_render_profile.py``).
 """
 
 from __future__ import annotations
