@@ -47,17 +47,8 @@ def gram_quadratic_form(
             f"{list(gram.shape)} and {list(bias.shape)}"
         )
     width = x.shape[1]
-    # 16-bit inputs only: float32 tiles of this shape exceed the shared memory of an H100 (and tl.dot would round
-    # them to TF32); float32 takes the reference.
-    half = x.dtype in (torch.float16, torch.bfloat16)
-    supported = width >= 16 and not width & (width - 1) and x.dtype == gram.dtype and (half or not x.is_cuda)
-    if not use_triton(backend, x.device) or (backend == "auto" and not supported):
+    if not _kernel_takes(backend, x, (gram,), "Gram"):
         return gram_quadratic_form_reference(x, gram, bias)
-    if not supported:
-        raise InputError(
-            f"the Triton Gram kernel takes a power-of-two width >= 16, gram in x's dtype and (on CUDA) 16-bit inputs, "
-            f"got width {width}, {x.dtype} and {gram.dtype}; use the torch backend"
-        )
     from vqff_ns.kernels import heads_triton
 
     x, gram, bias = x.contiguous(), gram.contiguous(), bias.contiguous()
@@ -71,6 +62,30 @@ def gram_quadratic_form(
             **extra, **launch_options(x.device, exact=False),
         )  # fmt: skip
     return out
+
+
+def _kernel_takes(backend: KernelBackend, x: Tensor, matrices: Sequence[Tensor], kernel: str) -> bool:
+    """Whether the CLIP head's Triton ``kernel`` runs on activations ``x`` [N, H] with ``matrices``: Triton runs on
+    ``x``'s device (:func:`~vqff_ns.kernels.launch.use_triton`) and the kernel takes them (a power-of-two H >= 16,
+    every matrix in ``x``'s dtype, 16-bit ``x`` on CUDA: float32 tiles of these shapes exceed an H100's shared memory,
+    and ``tl.dot`` would round them to TF32); under ``auto`` anything else takes the torch reference.
+
+    Raises:
+        InputError: ``triton`` asked for with inputs the kernel does not take.
+    """
+    width = x.shape[-1]
+    half = x.dtype in (torch.float16, torch.bfloat16)
+    same = all(t.dtype == x.dtype for t in matrices)
+    supported = width >= 16 and not width & (width - 1) and same and (half or not x.is_cuda)
+    if not use_triton(backend, x.device) or (backend == "auto" and not supported):
+        return False
+    if not supported:
+        raise InputError(
+            f"the Triton {kernel} kernel takes a power-of-two width >= 16, every matrix in the activations' dtype and "
+            f"(on CUDA) 16-bit inputs, got width {width}, activations {x.dtype}, matrices "
+            f"{', '.join(sorted({str(t.dtype) for t in matrices}))}; use the torch backend"
+        )
+    return True
 
 
 def composite_tail_reference(
@@ -153,16 +168,8 @@ def composite_tail(
             + ("" if hidden is None else f", {list(hidden[0].shape)}, {list(hidden[1].shape)}")
             + ("" if peaks is None else f" and peaks {list(peaks.shape)} {peaks.dtype} (want [G R] float32)")
         )
-    half = x.dtype in (torch.float16, torch.bfloat16)
-    same = all(t.dtype == x.dtype for t in (gram, *(hidden or ())))
-    supported = width >= 16 and not width & (width - 1) and same and (half or not x.is_cuda)
-    if not use_triton(backend, x.device) or (backend == "auto" and not supported):
+    if not _kernel_takes(backend, x, (gram, *(hidden or ())), "composite"):
         return composite_tail_reference(x, weights, gram, gram_bias, bias_sq, hidden, peaks)
-    if not supported:
-        raise InputError(
-            "the Triton composite kernel takes a power-of-two width >= 16, every matrix in x's dtype and (on CUDA) "
-            f"16-bit inputs, got width {width}, {x.dtype}; use the torch backend"
-        )
     from vqff_ns.kernels import heads_triton
 
     groups_rays = x.shape[0] // samples
@@ -257,16 +264,8 @@ def composite_head(
             f"{list(weights.shape)}, {list(group_bias.shape)}, {[(list(w.shape), list(b.shape)) for w, b in hidden]}, "
             f"{list(gram.shape)}, {list(gram_bias.shape)}" + ("" if peaks is None else f", {list(peaks.shape)}")
         )
-    half = pre.dtype in (torch.float16, torch.bfloat16)
-    same = all(t.dtype == pre.dtype for t in (gram, *(t for layer in hidden for t in layer)))
-    supported = width >= 16 and not width & (width - 1) and same and (half or not pre.is_cuda)
-    if not use_triton(backend, pre.device) or (backend == "auto" and not supported):
+    if not _kernel_takes(backend, pre, (gram, *(t for layer in hidden for t in layer)), "composite-head"):
         return composite_head_reference(pre, group_bias, hidden, weights, gram, gram_bias, bias_sq, peaks)
-    if not supported:
-        raise InputError(
-            "the Triton composite-head kernel takes a power-of-two width >= 16, every matrix in pre's dtype and (on "
-            f"CUDA) 16-bit inputs, got width {width}, {pre.dtype}; use the torch backend"
-        )
     from vqff_ns.kernels import heads_triton
 
     sums = torch.empty(groups * num_rays, width, dtype=torch.float32, device=pre.device)
