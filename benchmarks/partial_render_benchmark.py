@@ -77,7 +77,7 @@ def main() -> None:
         exact_ms, rows = [], {t: [] for t in args.tolerances}
         for i in views:
             camera = cameras[i : i + 1].to(model.device)
-            exact, best, _ = None, float("inf"), None
+            best = float("inf")
             for _ in range(args.repeats):
                 exact, seconds, _ = render(model, camera, sets, 0.0)
                 best = min(best, seconds)

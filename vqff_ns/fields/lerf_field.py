@@ -377,7 +377,8 @@ class _CompositeHead:
         self.first_bias = (first.bias.float()[None] + scales[:, None] * first.weight[:, feature_dim].float()).to(
             compute_dtype
         )  # [M, H]
-        self.hidden = [(layer.weight.to(compute_dtype), layer.bias.to(compute_dtype)) for layer in hidden]
+        # The hidden layers after the first as (W^T, b), the form both composite kernels and _linear_relu take.
+        self.hidden = [(layer.weight.to(compute_dtype).T, layer.bias.to(compute_dtype)) for layer in hidden]
         self.out_bias = last.bias.float()
         out_weight = last.weight.float()
         half = compute_dtype in (torch.float16, torch.bfloat16)
@@ -413,7 +414,7 @@ class _CompositeHead:
             peaks = flat.new_empty((m1 - m0) * num_rays, dtype=torch.float32) if lengths else None
             if pre is not None:
                 summed, totals = composite_head(
-                    pre, self.first_bias[m0:m1], [(w.T, b) for w, b in self.hidden], weights, self.gram,
+                    pre, self.first_bias[m0:m1], self.hidden, weights, self.gram,
                     self.gram_bias, self.bias_sq, self.tail_backend, peaks=peaks,
                 )  # fmt: skip
             else:
@@ -421,10 +422,10 @@ class _CompositeHead:
                 for i in range(m1 - m0):  # the per-sample part of the first layer, with each scale's bias, the ReLU
                     _linear_relu(flat, self.first_weight, self.first_bias[m0 + i], out=x[i])
                 x = x.view(-1, self.width)
-                for weight, bias in self.hidden[:-1]:
-                    x = _linear_relu(x, weight.T, bias)
+                for weight_t, bias in self.hidden[:-1]:
+                    x = _linear_relu(x, weight_t, bias)
                 # The last hidden layer, the norms and the weighted sum: one Triton kernel, or the torch route.
-                last_hidden = (self.hidden[-1][0].T, self.hidden[-1][1]) if self.hidden else None
+                last_hidden = self.hidden[-1] if self.hidden else None
                 summed, totals = composite_tail(
                     x, weights, self.gram, self.gram_bias, self.bias_sq, last_hidden, self.tail_backend, peaks=peaks
                 )

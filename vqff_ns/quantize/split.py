@@ -65,7 +65,9 @@ def _segment_sum(
     """Per segment, the sum of its rows: ``index_add_`` on the CPU; on CUDA (``sorted_sums`` None: by device) the
     local stage's sorted segment sums (no float atomics: the same bits every run). A dense one-hot matmul here cost
     the lossless export 0.25 s per 240x320 frame on an H200 (a 2048 x 76,800 one-hot per map and scale)."""
-    if rows.device.type == "cuda" if sorted_sums is None else sorted_sums:
+    if sorted_sums is None:
+        sorted_sums = rows.device.type == "cuda"
+    if sorted_sums:
         return sorted_segment_sums(rows[None], segments, seg)[0]
     return torch.zeros(segments, rows.shape[1], dtype=rows.dtype, device=rows.device).index_add_(0, seg, rows)
 
