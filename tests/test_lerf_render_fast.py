@@ -172,12 +172,14 @@ def test_partial_composite_renders_incoherent_rays_again():
     assert min_cosine(got[:, 8:], expected[:, 8:]) >= (1 - 0.005**2) ** 0.5 - 1e-6
 
 
-def test_partial_composite_checks_its_tolerance():
+def test_clip_composite_checks_its_tolerance_and_kernel_layers():
     field = tiny_model().language_field
     features, weights = torch.randn(2, 3, field.feature_dim), torch.rand(2, 3)
     for bad in (-0.1, 1.0):
         with pytest.raises(ValueError, match=r"tolerance must be in \[0, 1\)"):
             field.clip_composite(features, weights, torch.tensor(SCALES), tolerance=bad)
+    with pytest.raises(ValueError, match="kernel_layers must be all or last, got 'al'"):
+        field.clip_composite(features, weights, torch.tensor(SCALES), kernel_layers="al")
 
 
 def test_dino_composite_is_the_weighted_mean_of_the_head():

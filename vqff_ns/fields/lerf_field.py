@@ -218,6 +218,8 @@ class VQFFLanguageField(nn.Module):
         """
         if not 0.0 <= tolerance < 1.0:
             raise ValueError(f"tolerance must be in [0, 1), got {tolerance}")
+        if kernel_layers not in ("all", "last"):
+            raise ValueError(f"kernel_layers must be all or last, got {kernel_layers!r}")
         num_rays, num_samples = weights.shape
         scales = scales.to(device=features.device, dtype=torch.float32)
         layers = self._plain_layers(self.clip_head)

@@ -101,8 +101,9 @@ class VQFFLerfModelConfig(NerfactoModelConfig):
     asin(tolerance) of the every-sample render at every scale, a bound certified per ray after the head has run (rays
     that miss it are rendered again from every sample; VQFFLanguageField.clip_composite). 0.005: cosine >= 0.9999875
     to the every-sample render. It saves what a field's weights allow: nerfacto's proposal sampling spreads a ray's
-    weight over its near-surface samples (on the synthetic scenes 4% of the head at 0.005, docs/benchmarks.md). 0
-    (default): every sample, the exact rewrite. The reference path always renders every sample."""
+    weight over its near-surface samples (at 0.005 it saved 0.5% of the head on the GPU benchmark's field and 4% on
+    the CPU tiny preset's, docs/benchmarks.md). 0 (default): every sample, the exact rewrite. The reference path
+    always renders every sample."""
     feature_head_kernel_layers: Literal["all", "last"] = "last"
     """fused path with Triton: the CLIP head's hidden layers inside the composite kernel, all (every activation of a
     (sample, scale) row stays in registers) or the last (the others as cuBLAS matmuls that write their activations);
