@@ -23,9 +23,12 @@ from pathlib import Path
 
 import torch
 
-from vqff_ns.kernels.heads import composite_head, composite_tail, gram_quadratic_form
+from vqff_ns.kernels.heads import COMPOSITE_HEAD_PART, composite_head, composite_tail, gram_quadratic_form
 
 CONFIGS = [(128, 8, 2), (128, 8, 1), (128, 4, 2), (64, 4, 2), (64, 8, 2), (64, 4, 3), (32, 4, 2)]
+HEAD_CONFIGS = [(128, 8, 2), (128, 8, 1), (64, 4, 2), (64, 8, 2)]
+HEAD_PARTS = [COMPOSITE_HEAD_PART, 128, 256]
+"""composite_head's column blocks timed (``part``); ``BEST_HEAD`` is the fastest configuration at the default."""
 
 
 def torch_route(x, weights, gram, gram_bias, bias_sq, hidden):
@@ -62,6 +65,7 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=256)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--output", type=Path, required=True)
+    parser.add_argument("--head-only", action="store_true", help="time only the whole head (not the tail alone)")
     args = parser.parse_args()
     g = torch.Generator(device="cuda").manual_seed(0)
     dev, w = "cuda", args.width
@@ -94,7 +98,7 @@ def main() -> None:
         }
     )
     best = None
-    for config in CONFIGS:
+    for config in [] if args.head_only else CONFIGS:
         entry = {"route": "composite_tail", "config": config}
         try:
             sums, _ = composite_tail(x, weights, gram, gram_bias, bias_sq, hidden, "triton", blocks=[config])
@@ -148,24 +152,26 @@ def bench_head(args, report: dict, tail_blocks, gram, gram_bias, bias_sq):
             x = torch._addmm_activation(bias, x, weight_t)
         return composite_tail(x, weights, gram, gram_bias, bias_sq, hidden[-1], "triton", blocks=tail_blocks)
 
-    def fused(config):
+    def fused(config, part):
         pre = features @ first_t
-        return composite_head(pre, group_bias, hidden, weights, gram, gram_bias, bias_sq, "triton", blocks=[config])
+        return composite_head(
+            pre, group_bias, hidden, weights, gram, gram_bias, bias_sq, "triton", blocks=[config], part=part
+        )
 
     reference, _ = layered()
     runs = [{"route": "layered (cuBLAS layers + composite_tail)", "ms": time_ms(layered, args.repeats)}]
     runs[0]["tflops"] = flop / runs[0]["ms"] / 1e9
     print(json.dumps(runs[0]), flush=True)
     best = None
-    for config in CONFIGS:
-        entry = {"route": "composite_head", "config": config}
+    for part, config in ((p, c) for p in HEAD_PARTS for c in HEAD_CONFIGS):
+        entry = {"route": "composite_head", "config": config, "part": part}
         try:
-            sums, _ = fused(config)
+            sums, _ = fused(config, part)
             cosine = torch.nn.functional.cosine_similarity(sums.double(), reference.double(), dim=-1)
             entry["min_cosine_to_layered"] = float(cosine[reference.norm(dim=-1) > 0].min())
-            entry["ms"] = time_ms(lambda c=config: fused(c), args.repeats)
+            entry["ms"] = time_ms(lambda c=config, p=part: fused(c, p), args.repeats)
             entry["tflops"] = flop / entry["ms"] / 1e9
-            if best is None or entry["ms"] < best[1]:
+            if part == COMPOSITE_HEAD_PART and (best is None or entry["ms"] < best[1]):
                 best = (config, entry["ms"])
         except Exception as error:  # a configuration this GPU cannot run
             entry["error"] = f"{type(error).__name__}: {str(error)[:200]}"

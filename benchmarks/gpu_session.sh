@@ -28,7 +28,7 @@ set -uo pipefail
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-bench_out}
 mkdir -p "$OUT"
-stage=${1:?usage: gpu_session.sh lerf|lerf-export|lerf-profile|langsplat|lifting|eval|tests|lossless|grounding|finish|speed}
+stage=${1:?usage: gpu_session.sh speed-head|lerf|lerf-export|lerf-profile|langsplat|lifting|eval|tests|lossless|grounding|finish|speed}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/machine.txt"
 lscpu | grep -m1 'Model name' | tee -a "$OUT/machine.txt"
 python3 -c "import torch; print('torch', torch.__version__)" | tee -a "$OUT/machine.txt"
@@ -95,6 +95,31 @@ speed)
         --work-dir /tmp/export_lossless --output "$OUT/export_lossless_gpu.json" --quiet 2>"$OUT/export_lossless.log" \
         | tail -4
     (cd "$OUT" && tar cf logs.tar ./*.log ./*.txt && rm -f ./*.log ./*.txt)
+    ;;
+speed-head)
+    # Issue 25, session 14 (~9 min): the composite-head kernel's column blocks timed against the layered route, a
+    # time-boxed gpu-preset run, its exports (lossless and paper presets) with the head's hidden layers in the
+    # kernel ('all') and with cuBLAS ('last'), then the render profile and quality guard of both. Each step's
+    # timeout comes off one deadline so that the results come back inside the call.
+    deadline=$((SECONDS + ${SESSION_S:-540}))
+    left() { local t=$((deadline - SECONDS)); [ "$t" -gt "$1" ] && echo "$1" || echo $((t > 5 ? t : 5)); }
+    timeout "$(left 60)" python3 -m pytest -q -p no:cacheprovider tests/test_kernels.py -m gpu -k composite \
+        >"$OUT/kernel_tests.log" 2>&1; tail -1 "$OUT/kernel_tests.log"
+    timeout "$(left 110)" python3 benchmarks/composite_kernel_bench.py --head-only \
+        --output "$OUT/composite_kernel_bench.json" 2>"$OUT/composite_bench.log" | cut -c1-220
+    timeout "$(left 130)" python3 benchmarks/lerf_benchmark.py --preset gpu --device cuda --skip-naive \
+        --iterations "${SPEED_ITERS:-400}" --time-budget-s "${LERF_BUDGET_S:-40}" --kernel-backend triton \
+        --scene-dir /tmp/lerf_scene --work-dir /tmp/lerf_runs --output "$OUT/lerf_train.json" \
+        2>"$OUT/lerf_train.log" | grep -E "iterations/s|held-out cosine"
+    cfg=$(find /tmp/lerf_runs/gpu -name config.yml | sort | tail -1)
+    [ -n "$cfg" ] && timeout "$(left 230)" python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 \
+        --render-frames 1 --repeats 1 --feature-render-paths ${HEAD_EXPORT_PATHS:-fused:triton:0:all fused:triton} \
+        --presets lossless paper --work-dir /tmp/export_head --output "$OUT/export_head.json" --quiet \
+        2>"$OUT/export_head.log" | tail -8
+    [ -n "$cfg" ] && timeout "$(left 200)" python3 benchmarks/lerf_render_profile.py --load-config "$cfg" \
+        --paths fused fused_all_layers --skip profile --views 4 --output "$OUT/lerf_render_profile.json" \
+        2>"$OUT/lerf_profile.log" | tail -14
+    (cd "$OUT" && tar cf logs.tar ./*.log && rm -f ./*.log)
     ;;
 lerf)
     # vqff-lerf needs no gsplat: its kernels build in the background meanwhile (on the CPU cores, mostly during

@@ -221,7 +221,7 @@ def main() -> None:
         write()
     if "stages" not in args.skip:
         report["stages"] = {}
-        for name in ("baseline", "fused", "fused_all_layers", "fused_partial"):
+        for name in (n for n in ("baseline", "fused", "fused_all_layers", "fused_partial") if n in args.paths):
             configure(model, name)
             with StageTimer(model) as timer:
                 _, total = render(model, camera, sets)
@@ -238,7 +238,11 @@ def main() -> None:
     if "guard" not in args.skip:
         n = len(cameras)
         views = sorted({round(i * (n - 1) / max(args.views - 1, 1)) for i in range(args.views)})
-        compared = ("fused", "fused_all_layers", "fused_partial", "fused_all_layers_partial", "fused_tolerance_0.02")
+        compared = tuple(
+            n
+            for n in ("fused", "fused_all_layers", "fused_partial", "fused_all_layers_partial", "fused_tolerance_0.02")
+            if n in args.paths
+        )
         guard: dict = {"views": views, "bar": {"min": GUARD_MIN, "mean": GUARD_MEAN}, "per_view": []}
         sums: dict = {}
         for i in views:

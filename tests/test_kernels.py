@@ -280,12 +280,15 @@ def test_composite_tail_is_the_weighted_sum_of_unit_outputs(groups, rays, sample
         composite_tail(x, weights, gram, gram_bias, bias_sq, hidden, "torch", peaks=torch.zeros(groups * rays + 1))
 
 
-@pytest.mark.parametrize(("groups", "rays", "samples", "layers"), [(3, 11, 24, 2), (2, 7, 5, 1), (1, 3, 130, 3)])
-def test_composite_head_is_the_tail_after_the_first_layers(groups, rays, samples, layers):
+@pytest.mark.parametrize(
+    ("groups", "rays", "samples", "layers", "width", "part"),
+    [(3, 11, 24, 2, 16, None), (2, 7, 5, 1, 32, 16), (1, 3, 130, 3, 64, 16)],
+)
+def test_composite_head_is_the_tail_after_the_first_layers(groups, rays, samples, layers, width, part):
     """Every hidden layer in the kernel (interpreted here) and its torch route against the float64 definition:
     per group relu(pre + b_g), the hidden layers, then the tail; the peaks; rays not a multiple of a block's, more
-    samples than a block's rows, zero-weight rays; float32 and half inputs."""
-    width = 16
+    samples than a block's rows, zero-weight rays; float32 and half inputs; activations in 1, 2 and 4 column
+    blocks (``part``)."""
     g = torch.Generator().manual_seed(groups * 10 + samples)
     pre = torch.randn(rays * samples, width, generator=g)
     group_bias = torch.randn(groups, width, generator=g)
@@ -303,7 +306,7 @@ def test_composite_head_is_the_tail_after_the_first_layers(groups, rays, samples
     for backend in ("triton", "torch"):
         peaks = torch.empty(groups * rays)
         got_sums, got_totals = composite_head(
-            pre, group_bias, hidden, weights, gram, gram_bias, bias_sq, backend, peaks=peaks
+            pre, group_bias, hidden, weights, gram, gram_bias, bias_sq, backend, peaks=peaks, part=part
         )
         torch.testing.assert_close(got_sums.double(), sums, rtol=1e-4, atol=1e-4)
         torch.testing.assert_close(got_totals.double(), totals, rtol=1e-5, atol=1e-5)
@@ -313,7 +316,7 @@ def test_composite_head_is_the_tail_after_the_first_layers(groups, rays, samples
     assert torch.equal(got_totals.view(groups, rays)[:, 1], torch.zeros(groups))
     half = [(w.half(), b.half()) for w, b in hidden]
     got_sums, _ = composite_head(
-        pre.half(), group_bias, half, weights, gram.half(), gram_bias.half(), bias_sq, "triton"
+        pre.half(), group_bias, half, weights, gram.half(), gram_bias.half(), bias_sq, "triton", part=part
     )
     scale = sums.abs().amax()
     torch.testing.assert_close(got_sums.double() / scale, sums / scale, rtol=0, atol=2e-2)
@@ -321,6 +324,8 @@ def test_composite_head_is_the_tail_after_the_first_layers(groups, rays, samples
         composite_head(pre[:-1], group_bias, hidden, weights, gram, gram_bias, bias_sq, "triton")
     with pytest.raises(InputError, match="at least one hidden layer"):
         composite_head(pre, group_bias, [], weights, gram, gram_bias, bias_sq, "triton")
+    with pytest.raises(InputError, match="part must be a power of two >= 16 dividing the width"):
+        composite_head(pre, group_bias, hidden, weights, gram, gram_bias, bias_sq, "triton", part=8)
 
 
 @pytest.mark.gpu

@@ -223,6 +223,7 @@ def composite_head(
     backend: KernelBackend = "auto",
     blocks: Sequence[tuple[int, int, int]] | None = None,
     peaks: Float[Tensor, " G"] | None = None,
+    part: int | None = None,
 ) -> tuple[Float[Tensor, "G H"], Float[Tensor, " G"]]:
     """The CLIP composite from the first layer's products on (``VQFFLanguageField.clip_composite``): for
     ``pre`` = the first layer's per-sample products ``W_f f`` of R rays x K samples (rows ordered (ray, sample)),
@@ -240,6 +241,8 @@ def composite_head(
         weights, gram, gram_bias, bias_sq, backend, peaks: as :func:`composite_tail`.
         blocks: as :func:`composite_tail`'s (default: ``VQFF_COMPOSITE_HEAD_BLOCKS`` if set, else
             :data:`COMPOSITE_BLOCKS`).
+        part: the Triton kernel's column block (a power of two >= 16 dividing H; default
+            :data:`COMPOSITE_HEAD_PART`, or H if smaller): each layer is (H / part)^2 tile products.
 
     Returns:
         sums [G R, H] and totals [G R] (group-major), float32.
@@ -264,6 +267,9 @@ def composite_head(
             f"{list(weights.shape)}, {list(group_bias.shape)}, {[(list(w.shape), list(b.shape)) for w, b in hidden]}, "
             f"{list(gram.shape)}, {list(gram_bias.shape)}" + ("" if peaks is None else f", {list(peaks.shape)}")
         )
+    part = min(width, COMPOSITE_HEAD_PART if part is None else part)
+    if part < 16 or part & (part - 1) or width % part:
+        raise InputError(f"composite_head's part must be a power of two >= 16 dividing the width {width}, got {part}")
     if not _kernel_takes(backend, pre, (gram, *(t for layer in hidden for t in layer)), "composite-head"):
         return composite_head_reference(pre, group_bias, hidden, weights, gram, gram_bias, bias_sq, peaks)
     from vqff_ns.kernels import heads_triton
@@ -281,7 +287,7 @@ def composite_head(
     def launch(block_rows: int, rays_per_block: int, block_rays: int, extra: dict) -> None:
         kernel[(-(-num_rays // rays_per_block), groups)](
             pre, group_bias, hidden_t, hidden_bias, gram, gram_bias, weights, sums, totals,
-            totals if peaks is None else peaks, bias_sq, num_rays, width=width, samples=samples,
+            totals if peaks is None else peaks, bias_sq, num_rays, width=width, part=part, samples=samples,
             num_hidden=len(hidden), rays_per_block=rays_per_block, block_rays=block_rays, block_rows=block_rows,
             has_peaks=peaks is not None, **extra,
         )  # fmt: skip
@@ -320,6 +326,10 @@ def _launch_by_rays(
                 raise
     raise AssertionError("unreachable: candidates is never empty and its last error is re-raised")
 
+
+COMPOSITE_HEAD_PART = 64
+"""The composite-head kernel's column block: at width 256, 16 [rows, 64] x [64, 64] products a layer (whole
+[256, 256] matrices in registers spilled, 1.5 kB a thread on sm_90 by ptxas; 64-column blocks: none)."""
 
 COMPOSITE_BLOCKS: tuple[tuple[int, int, int], ...] = ((128, 8, 2), (64, 4, 2))
 """(rows, warps, stages) per program of the composite kernel on CUDA, tried in order: a configuration that needs

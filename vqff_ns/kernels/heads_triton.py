@@ -113,6 +113,7 @@ def composite_head_kernel(
     bias_sq_ptr,
     num_rays,
     width: tl.constexpr,
+    part: tl.constexpr,
     samples: tl.constexpr,
     num_hidden: tl.constexpr,
     rays_per_block: tl.constexpr,
@@ -123,7 +124,10 @@ def composite_head_kernel(
     """Program (ray block, group): ``rays_per_block`` whole rays of the per-sample first-layer products ``pre``
     (shared by the groups), the group's bias and the ReLU, ``num_hidden`` hidden layers, each row's norm
     ``sqrt(h . (G h + g) + |c|^2)``, ``a = w / norm`` over its largest entry per ray, and per ray ``sum_k a_k h_k``
-    and ``sum_k a_k`` (float32; with ``has_peaks`` the largest ``w / norm``). Every activation stays in registers."""
+    and ``sum_k a_k`` (float32; with ``has_peaks`` the largest ``w / norm``). Every activation stays in registers,
+    as a tuple of ``width / part`` column blocks: each layer is (width / part)^2 products of [rows, part] x
+    [part, part] tiles, so no [width, width] matrix is ever held in registers (at width 256, a whole one is 64
+    registers a thread beside the 128 of the accumulator: the kernel spilled)."""
     group = tl.program_id(1).to(tl.int64)
     first_ray = tl.program_id(0).to(tl.int64) * rays_per_block
     local = tl.arange(0, block_rows)
@@ -131,18 +135,34 @@ def composite_head_kernel(
     ray = first_ray + ray_of_row
     valid = (local < rays_per_block * samples) & (ray < num_rays)
     rows = first_ray * samples + local
-    cols = tl.arange(0, width)
-    x = tl.load(pre_ptr + rows[:, None] * width + cols[None, :], mask=valid[:, None], other=0.0).to(tl.float32)
-    x += tl.load(group_bias_ptr + group * width + cols).to(tl.float32)[None, :]
-    h = tl.maximum(x, 0.0).to(pre_ptr.dtype.element_ty)
-    for layer in tl.static_range(num_hidden):
-        w = tl.load(hidden_t_ptr + layer * width * width + cols[:, None] * width + cols[None, :])
-        acc = tl.dot(h, w) + tl.load(hidden_bias_ptr + layer * width + cols).to(tl.float32)[None, :]
-        h = tl.maximum(acc, 0.0).to(pre_ptr.dtype.element_ty)
-    gh = tl.dot(h, tl.load(gram_ptr + cols[:, None] * width + cols[None, :]))
-    gh += tl.load(gram_bias_ptr + cols).to(tl.float32)[None, :]
-    squared = tl.reduce(gh * h.to(tl.float32), 1, _sum_combine) + tl.load(bias_sq_ptr)
-    norms = tl.sqrt(tl.maximum(squared, 1e-24))
+    cols = tl.arange(0, part)
+    parts: tl.constexpr = width // part
+    dtype = pre_ptr.dtype.element_ty
+    h = ()
+    for i in tl.static_range(parts):
+        x = tl.load(pre_ptr + rows[:, None] * width + i * part + cols[None, :], mask=valid[:, None], other=0.0)
+        x = x.to(tl.float32) + tl.load(group_bias_ptr + group * width + i * part + cols).to(tl.float32)[None, :]
+        h = h + (tl.maximum(x, 0.0).to(dtype),)
+    blocks = cols[:, None] * width + cols[None, :]  # one [part, part] tile of a [width, width] matrix
+    for layer in range(num_hidden):  # a loop, not unrolled: the compiler keeps fewer tiles live (no spills)
+        matrix = hidden_t_ptr + layer * width * width
+        acc = ()
+        for j in tl.static_range(parts):
+            a = tl.dot(h[0], tl.load(matrix + j * part + blocks))
+            for i in tl.static_range(1, parts):
+                a = tl.dot(h[i], tl.load(matrix + i * part * width + j * part + blocks), a)
+            acc = acc + (a + tl.load(hidden_bias_ptr + layer * width + j * part + cols).to(tl.float32)[None, :],)
+        h = ()
+        for j in tl.static_range(parts):
+            h = h + (tl.maximum(acc[j], 0.0).to(dtype),)
+    squared = tl.full((block_rows,), 0.0, tl.float32)
+    for j in tl.static_range(parts):  # each column block of G h is summed into the norms at once (not held)
+        gh = tl.dot(h[0], tl.load(gram_ptr + j * part + blocks))
+        for i in tl.static_range(1, parts):
+            gh = tl.dot(h[i], tl.load(gram_ptr + i * part * width + j * part + blocks), gh)
+        gh += tl.load(gram_bias_ptr + j * part + cols).to(tl.float32)[None, :]
+        squared += tl.reduce(gh * h[j].to(tl.float32), 1, _sum_combine)
+    norms = tl.sqrt(tl.maximum(squared + tl.load(bias_sq_ptr), 1e-24))
     sample = local - ray_of_row * samples
     w = tl.load(weights_ptr + ray * samples + sample, mask=valid, other=0.0).to(tl.float32)
     a = tl.where(valid, w / norms, 0.0)
@@ -150,11 +170,13 @@ def composite_head_kernel(
     mine = tl.where(ray_of_row[None, :] == ray_ids[:, None], a[None, :], 0.0)
     peak = tl.reduce(mine, 1, _elementwise_max)
     mine = mine / tl.maximum(peak, 1e-30)[:, None]
-    sums = tl.dot(mine.to(h.dtype), h)
+    mine_h = mine.to(dtype)
     out_ray = first_ray + ray_ids
     keep = (ray_ids < rays_per_block) & (out_ray < num_rays)
     out = group * num_rays + out_ray
-    tl.store(sums_ptr + out[:, None] * width + cols[None, :], sums, mask=keep[:, None])
+    for i in tl.static_range(parts):
+        sums = tl.dot(mine_h, h[i])
+        tl.store(sums_ptr + out[:, None] * width + i * part + cols[None, :], sums, mask=keep[:, None])
     tl.store(totals_ptr + out, tl.reduce(mine, 1, _sum_combine), mask=keep)
     if has_peaks:
         tl.store(peaks_ptr + out, peak, mask=keep)
