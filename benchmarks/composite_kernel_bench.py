@@ -23,11 +23,11 @@ from pathlib import Path
 
 import torch
 
-from vqff_ns.kernels.heads import COMPOSITE_HEAD_PART, composite_head, composite_tail, gram_quadratic_form
+from vqff_ns.kernels.heads import COMPOSITE_PART, composite_head, composite_tail, gram_quadratic_form
 
 CONFIGS = [(128, 8, 2), (128, 8, 1), (128, 4, 2), (64, 4, 2), (64, 8, 2), (64, 4, 3), (32, 4, 2)]
 HEAD_CONFIGS = [(128, 8, 2), (128, 8, 1), (64, 4, 2), (64, 8, 2)]
-HEAD_PARTS = [COMPOSITE_HEAD_PART, 128, 256]
+HEAD_PARTS = [COMPOSITE_PART, 128, 256]
 """composite_head's column blocks timed (``part``); ``BEST_HEAD`` is the fastest configuration at the default."""
 
 
@@ -171,7 +171,7 @@ def bench_head(args, report: dict, tail_blocks, gram, gram_bias, bias_sq):
             entry["min_cosine_to_layered"] = float(cosine[reference.norm(dim=-1) > 0].min())
             entry["ms"] = time_ms(lambda c=config, p=part: fused(c, p), args.repeats)
             entry["tflops"] = flop / entry["ms"] / 1e9
-            if part == COMPOSITE_HEAD_PART and (best is None or entry["ms"] < best[1]):
+            if part == COMPOSITE_PART and (best is None or entry["ms"] < best[1]):
                 best = (config, entry["ms"])
         except Exception as error:  # a configuration this GPU cannot run
             entry["error"] = f"{type(error).__name__}: {str(error)[:200]}"

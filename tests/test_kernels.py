@@ -242,11 +242,14 @@ def _composite_tail_exact(x, weights, out_w, out_b, hidden):
     return (a[..., None] * h.view(-1, k, h.shape[1])).sum(1), a.sum(-1)
 
 
-@pytest.mark.parametrize(("groups", "rays", "samples", "width"), [(3, 11, 24, 32), (2, 7, 5, 16), (1, 3, 130, 16)])
+@pytest.mark.parametrize(
+    ("groups", "rays", "samples", "width", "part"), [(3, 11, 24, 32, 16), (2, 7, 5, 16, None), (1, 3, 130, 64, 16)]
+)
 @pytest.mark.parametrize("with_hidden", [True, False])
-def test_composite_tail_is_the_weighted_sum_of_unit_outputs(groups, rays, samples, width, with_hidden):
+def test_composite_tail_is_the_weighted_sum_of_unit_outputs(groups, rays, samples, width, part, with_hidden):
     """The kernel (interpreted here) and the torch route against the float64 definition: rays not a multiple of a
-    block's, more samples than a block's 128 rows, zero-weight rays and samples; float32 and half inputs."""
+    block's, more samples than a block's 128 rows, zero-weight rays and samples; float32 and half inputs;
+    activations in 1, 2 and 4 column blocks."""
     g = torch.Generator().manual_seed(groups * 100 + samples)
     x = torch.randn(groups * rays * samples, width, generator=g).relu()
     weights = torch.rand(rays, samples, generator=g) * (torch.rand(rays, samples, generator=g) > 0.2)
@@ -262,16 +265,20 @@ def test_composite_tail_is_the_weighted_sum_of_unit_outputs(groups, rays, sample
     peaks = (weights.double().repeat(groups, 1) / norms).amax(dim=-1)  # each ray's largest w / |o|
     for backend in ("triton", "torch"):
         got_peaks = torch.full((groups * rays,), -1.0)
-        got_sums, got_totals = composite_tail(x, weights, gram, gram_bias, bias_sq, hidden, backend, peaks=got_peaks)
+        got_sums, got_totals = composite_tail(
+            x, weights, gram, gram_bias, bias_sq, hidden, backend, peaks=got_peaks, part=part
+        )
         assert got_sums.dtype == got_totals.dtype == torch.float32
         torch.testing.assert_close(got_sums.double(), sums, rtol=1e-4, atol=1e-4)
         torch.testing.assert_close(got_totals.double(), totals, rtol=1e-5, atol=1e-5)
         torch.testing.assert_close(got_peaks.double(), peaks, rtol=1e-5, atol=1e-7)
-        unrequested = composite_tail(x, weights, gram, gram_bias, bias_sq, hidden, backend)
+        unrequested = composite_tail(x, weights, gram, gram_bias, bias_sq, hidden, backend, part=part)
         assert torch.equal(unrequested[0], got_sums) and torch.equal(unrequested[1], got_totals)
     assert torch.equal(got_totals.view(groups, rays)[:, 1], torch.zeros(groups))
     half = tuple(t.half() for t in hidden) if hidden is not None else None
-    got_sums, got_totals = composite_tail(x.half(), weights, gram.half(), gram_bias.half(), bias_sq, half, "triton")
+    got_sums, got_totals = composite_tail(
+        x.half(), weights, gram.half(), gram_bias.half(), bias_sq, half, "triton", part=part
+    )
     scale = sums.abs().amax()
     torch.testing.assert_close(got_sums.double() / scale, sums / scale, rtol=0, atol=2e-2)
     with pytest.raises(InputError, match=r"takes x \[G R K, H\]"):

@@ -125,6 +125,7 @@ def composite_tail(
     backend: KernelBackend = "auto",
     blocks: Sequence[tuple[int, int, int]] | None = None,
     peaks: Float[Tensor, " G"] | None = None,
+    part: int | None = None,
 ) -> tuple[Float[Tensor, "G H"], Float[Tensor, " G"]]:
     """The CLIP composite's tail in one pass over the activations (``VQFFLanguageField.clip_composite``): for rows
     ``x`` = G groups (scales) x R rays x K samples of hidden activations, optionally the last hidden layer
@@ -147,6 +148,8 @@ def composite_tail(
             :data:`COMPOSITE_BLOCKS`; a fixed list, so a GPU gives the same bits every run).
         peaks: if given, a [G R] float32 tensor that receives each ray's largest ``w / norm`` (the divisor of its
             weights: ``sum_k w_k / norm_k = totals * peaks``).
+        part: the Triton kernel's column block (a power of two >= 16 dividing H; default :data:`COMPOSITE_PART`,
+            or H if smaller): a layer is (H / part)^2 tile products.
 
     Returns:
         sums [G R, H] and totals [G R], float32.
@@ -168,29 +171,15 @@ def composite_tail(
             + ("" if hidden is None else f", {list(hidden[0].shape)}, {list(hidden[1].shape)}")
             + ("" if peaks is None else f" and peaks {list(peaks.shape)} {peaks.dtype} (want [G R] float32)")
         )
+    part = _column_part(width, part)
     if not _kernel_takes(backend, x, (gram, *(hidden or ())), "composite"):
         return composite_tail_reference(x, weights, gram, gram_bias, bias_sq, hidden, peaks)
-    from vqff_ns.kernels import heads_triton
-
-    groups_rays = x.shape[0] // samples
-    sums = torch.empty(groups_rays, width, dtype=torch.float32, device=x.device)
-    totals = torch.empty(groups_rays, dtype=torch.float32, device=x.device)
-    x, gram, gram_bias = x.contiguous(), gram.contiguous(), gram_bias.contiguous()
-    weights = weights.float().contiguous()
-    hidden_t, hidden_bias = (t.contiguous() for t in hidden) if hidden is not None else (gram, gram_bias)
-    bias_sq = torch.as_tensor(bias_sq, dtype=torch.float32, device=x.device).reshape(1)
-    kernel = compiled(heads_triton.composite_tail_kernel, x.device)
-
-    def launch(block_rows: int, rays_per_block: int, block_rays: int, extra: dict) -> None:
-        kernel[(-(-groups_rays // rays_per_block),)](
-            x, hidden_t, hidden_bias, gram, gram_bias, weights, sums, totals, totals if peaks is None else peaks,
-            bias_sq, groups_rays, num_rays, width=width, samples=samples, rays_per_block=rays_per_block,
-            block_rays=block_rays, block_rows=block_rows, block_k=min(64, width), has_hidden=hidden is not None,
-            has_peaks=peaks is not None, **extra,
-        )  # fmt: skip
-
-    _launch_by_rays(launch, samples, x.device, blocks)
-    return sums, totals
+    groups = x.shape[0] // (num_rays * samples)
+    hidden_t, hidden_bias = (hidden[0][None], hidden[1][None]) if hidden is not None else (gram[None], gram_bias[None])
+    return _composite(
+        x, None, hidden_t, hidden_bias, int(hidden is not None), weights, gram, gram_bias, bias_sq, groups,
+        num_rays * samples * width, blocks, "VQFF_COMPOSITE_BLOCKS", peaks, part,
+    )  # fmt: skip
 
 
 def composite_head_reference(
@@ -241,8 +230,7 @@ def composite_head(
         weights, gram, gram_bias, bias_sq, backend, peaks: as :func:`composite_tail`.
         blocks: as :func:`composite_tail`'s (default: ``VQFF_COMPOSITE_HEAD_BLOCKS`` if set, else
             :data:`COMPOSITE_BLOCKS`).
-        part: the Triton kernel's column block (a power of two >= 16 dividing H; default
-            :data:`COMPOSITE_HEAD_PART`, or H if smaller): each layer is (H / part)^2 tile products.
+        part: as :func:`composite_tail`'s.
 
     Returns:
         sums [G R, H] and totals [G R] (group-major), float32.
@@ -267,33 +255,74 @@ def composite_head(
             f"{list(weights.shape)}, {list(group_bias.shape)}, {[(list(w.shape), list(b.shape)) for w, b in hidden]}, "
             f"{list(gram.shape)}, {list(gram_bias.shape)}" + ("" if peaks is None else f", {list(peaks.shape)}")
         )
-    part = min(width, COMPOSITE_HEAD_PART if part is None else part)
-    if part < 16 or part & (part - 1) or width % part:
-        raise InputError(f"composite_head's part must be a power of two >= 16 dividing the width {width}, got {part}")
+    part = _column_part(width, part)
     if not _kernel_takes(backend, pre, (gram, *(t for layer in hidden for t in layer)), "composite-head"):
         return composite_head_reference(pre, group_bias, hidden, weights, gram, gram_bias, bias_sq, peaks)
+    hidden_t = torch.stack([w for w, _ in hidden])
+    hidden_bias = torch.stack([b for _, b in hidden])
+    return _composite(
+        pre, group_bias, hidden_t, hidden_bias, len(hidden), weights, gram, gram_bias, bias_sq, groups, 0, blocks,
+        "VQFF_COMPOSITE_HEAD_BLOCKS", peaks, part,
+    )  # fmt: skip
+
+
+def _column_part(width: int, part: int | None) -> int:
+    """The composite kernel's column block: ``part`` (default :data:`COMPOSITE_PART`) capped at ``width``.
+
+    Raises:
+        InputError: not a power of two >= 16 dividing ``width``.
+    """
+    part = min(width, COMPOSITE_PART if part is None else part)
+    if part < 16 or part & (part - 1) or width % part:
+        raise InputError(
+            f"the composite kernel's part must be a power of two >= 16 dividing the width {width}, got {part}"
+        )
+    return part
+
+
+def _composite(
+    x: Tensor,
+    group_bias: Tensor | None,
+    hidden_t: Tensor,
+    hidden_bias: Tensor,
+    num_hidden: int,
+    weights: Tensor,
+    gram: Tensor,
+    gram_bias: Tensor,
+    bias_sq: float | Tensor,
+    groups: int,
+    group_stride: int,
+    blocks: Sequence[tuple[int, int, int]] | None,
+    variable: str,
+    peaks: Tensor | None,
+    part: int,
+) -> tuple[Tensor, Tensor]:
+    """Launches ``heads_triton.composite_kernel`` over (ray blocks, groups) for :func:`composite_tail` (each group's
+    rows ``group_stride`` elements apart) and :func:`composite_head` (stride 0: the groups share ``x``, each adds its
+    ``group_bias`` before a ReLU); ``hidden_t`` / ``hidden_bias`` stack the ``num_hidden`` layers."""
     from vqff_ns.kernels import heads_triton
 
-    sums = torch.empty(groups * num_rays, width, dtype=torch.float32, device=pre.device)
-    totals = torch.empty(groups * num_rays, dtype=torch.float32, device=pre.device)
-    pre, gram, gram_bias = pre.contiguous(), gram.contiguous(), gram_bias.contiguous()
-    group_bias = group_bias.float().contiguous()
-    hidden_t = torch.stack([w for w, _ in hidden]).contiguous()
-    hidden_bias = torch.stack([b for _, b in hidden]).contiguous()
+    num_rays, samples = weights.shape
+    width = x.shape[1]
+    sums = torch.empty(groups * num_rays, width, dtype=torch.float32, device=x.device)
+    totals = torch.empty(groups * num_rays, dtype=torch.float32, device=x.device)
+    x, gram, gram_bias = x.contiguous(), gram.contiguous(), gram_bias.contiguous()
+    hidden_t, hidden_bias = hidden_t.contiguous(), hidden_bias.contiguous()
+    group_bias = group_bias.float().contiguous() if group_bias is not None else totals
     weights = weights.float().contiguous()
-    bias_sq = torch.as_tensor(bias_sq, dtype=torch.float32, device=pre.device).reshape(1)
-    kernel = compiled(heads_triton.composite_head_kernel, pre.device)
+    bias_sq = torch.as_tensor(bias_sq, dtype=torch.float32, device=x.device).reshape(1)
+    kernel = compiled(heads_triton.composite_kernel, x.device)
 
     def launch(block_rows: int, rays_per_block: int, block_rays: int, extra: dict) -> None:
         kernel[(-(-num_rays // rays_per_block), groups)](
-            pre, group_bias, hidden_t, hidden_bias, gram, gram_bias, weights, sums, totals,
-            totals if peaks is None else peaks, bias_sq, num_rays, width=width, part=part, samples=samples,
-            num_hidden=len(hidden), rays_per_block=rays_per_block, block_rays=block_rays, block_rows=block_rows,
-            has_peaks=peaks is not None, **extra,
+            x, group_bias, hidden_t, hidden_bias, gram, gram_bias, weights, sums, totals,
+            totals if peaks is None else peaks, bias_sq, num_rays, group_stride, width=width, part=part,
+            samples=samples, num_hidden=num_hidden, rays_per_block=rays_per_block, block_rays=block_rays,
+            block_rows=block_rows, has_group_bias=group_bias is not totals, has_peaks=peaks is not None, **extra,
         )  # fmt: skip
 
     if groups:
-        _launch_by_rays(launch, samples, pre.device, blocks, "VQFF_COMPOSITE_HEAD_BLOCKS")
+        _launch_by_rays(launch, samples, x.device, blocks, variable)
     return sums, totals
 
 
@@ -327,9 +356,9 @@ def _launch_by_rays(
     raise AssertionError("unreachable: candidates is never empty and its last error is re-raised")
 
 
-COMPOSITE_HEAD_PART = 64
-"""The composite-head kernel's column block: at width 256, 16 [rows, 64] x [64, 64] products a layer (whole
-[256, 256] matrices in registers spilled, 1.5 kB a thread on sm_90 by ptxas; 64-column blocks: none)."""
+COMPOSITE_PART = 64
+"""The composite kernel's column block: at width 256, 16 [rows, 64] x [64, 64] tile products a layer (with whole
+[256, 256] matrices in registers, the kernels spilled 0.3-1.5 kB a thread on sm_90, by ptxas)."""
 
 COMPOSITE_BLOCKS: tuple[tuple[int, int, int], ...] = ((128, 8, 2), (64, 4, 2))
 """(rows, warps, stages) per program of the composite kernel on CUDA, tried in order: a configuration that needs

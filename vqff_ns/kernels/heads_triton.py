@@ -1,8 +1,9 @@
 """Triton kernels of the CLIP head's export render (imported only where Triton runs; see heads.py).
 
 ``gram_quadratic_form_kernel``: per block of rows of the last hidden activations ``h``, ``h . (G h + g)``,
-accumulated in float32 on the tensor cores, without writing ``G h`` out. ``composite_tail_kernel``: per block of whole
-rays, the last hidden layer, those norms and each ray's weighted sum, with ``h`` kept in registers.
+accumulated in float32 on the tensor cores, without writing ``G h`` out. ``composite_kernel``: per block of whole
+rays and per scale, the hidden layers (none, the last, or all of them after the first layer's products), those norms
+and each ray's weighted sum, with every activation kept in registers.
 """
 
 import triton.language as tl
@@ -34,73 +35,8 @@ def gram_quadratic_form_kernel(
     tl.store(out_ptr + rows, tl.reduce(acc * x, 1, _sum_combine), mask=valid)
 
 
-def composite_tail_kernel(
+def composite_kernel(
     x_ptr,
-    hidden_t_ptr,
-    hidden_bias_ptr,
-    gram_ptr,
-    gram_bias_ptr,
-    weights_ptr,
-    sums_ptr,
-    totals_ptr,
-    peaks_ptr,
-    bias_sq_ptr,
-    num_rays,
-    rays_per_group,
-    width: tl.constexpr,
-    samples: tl.constexpr,
-    rays_per_block: tl.constexpr,
-    block_rays: tl.constexpr,
-    block_rows: tl.constexpr,
-    block_k: tl.constexpr,
-    has_hidden: tl.constexpr,
-    has_peaks: tl.constexpr,
-):
-    """``rays_per_block`` whole rays (``samples`` rows each) per program: the last hidden layer (``has_hidden``),
-    each row's norm ``sqrt(h . (G h + g) + |c|^2)``, ``a = w / norm`` divided by its largest entry per ray, and per
-    ray ``sum_k a_k h_k`` and ``sum_k a_k`` (float32); with ``has_peaks`` each ray's largest ``w / norm`` too."""
-    first_ray = tl.program_id(0).to(tl.int64) * rays_per_block
-    local = tl.arange(0, block_rows)
-    ray_of_row = local // samples
-    ray = first_ray + ray_of_row
-    valid = (local < rays_per_block * samples) & (ray < num_rays)
-    rows = first_ray * samples + local
-    cols = tl.arange(0, width)
-    if has_hidden:
-        acc = tl.full((block_rows, width), 0.0, tl.float32)
-        for k0 in range(0, width, block_k):
-            ks = k0 + tl.arange(0, block_k)
-            a = tl.load(x_ptr + rows[:, None] * width + ks[None, :], mask=valid[:, None], other=0.0)
-            b = tl.load(hidden_t_ptr + ks[:, None] * width + cols[None, :])
-            acc = tl.dot(a, b, acc)
-        acc += tl.load(hidden_bias_ptr + cols).to(tl.float32)[None, :]
-        h = tl.maximum(acc, 0.0).to(x_ptr.dtype.element_ty)
-    else:
-        h = tl.load(x_ptr + rows[:, None] * width + cols[None, :], mask=valid[:, None], other=0.0)
-    gh = tl.dot(h, tl.load(gram_ptr + cols[:, None] * width + cols[None, :]))
-    gh += tl.load(gram_bias_ptr + cols).to(tl.float32)[None, :]
-    squared = tl.reduce(gh * h.to(tl.float32), 1, _sum_combine) + tl.load(bias_sq_ptr)
-    norms = tl.sqrt(tl.maximum(squared, 1e-24))
-    sample = local - ray_of_row * samples
-    w = tl.load(weights_ptr + (ray % rays_per_group) * samples + sample, mask=valid, other=0.0).to(tl.float32)
-    a = tl.where(valid, w / norms, 0.0)
-    # Each ray's weights as a row of A [rays, rows] (zero elsewhere), divided by the row's largest: the weighted sums
-    # are one product A h on the tensor cores, in h's dtype with float32 accumulation (the torch route's bmm).
-    ray_ids = tl.arange(0, block_rays)
-    mine = tl.where(ray_of_row[None, :] == ray_ids[:, None], a[None, :], 0.0)
-    peak = tl.reduce(mine, 1, _elementwise_max)
-    mine = mine / tl.maximum(peak, 1e-30)[:, None]
-    sums = tl.dot(mine.to(h.dtype), h)
-    out_ray = first_ray + ray_ids
-    keep = (ray_ids < rays_per_block) & (out_ray < num_rays)
-    if has_peaks:
-        tl.store(peaks_ptr + out_ray, peak, mask=keep)
-    tl.store(sums_ptr + out_ray[:, None] * width + cols[None, :], sums, mask=keep[:, None])
-    tl.store(totals_ptr + out_ray, tl.reduce(mine, 1, _sum_combine), mask=keep)
-
-
-def composite_head_kernel(
-    pre_ptr,
     group_bias_ptr,
     hidden_t_ptr,
     hidden_bias_ptr,
@@ -112,6 +48,7 @@ def composite_head_kernel(
     peaks_ptr,
     bias_sq_ptr,
     num_rays,
+    group_stride,
     width: tl.constexpr,
     part: tl.constexpr,
     samples: tl.constexpr,
@@ -119,15 +56,18 @@ def composite_head_kernel(
     rays_per_block: tl.constexpr,
     block_rays: tl.constexpr,
     block_rows: tl.constexpr,
+    has_group_bias: tl.constexpr,
     has_peaks: tl.constexpr,
 ):
-    """Program (ray block, group): ``rays_per_block`` whole rays of the per-sample first-layer products ``pre``
-    (shared by the groups), the group's bias and the ReLU, ``num_hidden`` hidden layers, each row's norm
-    ``sqrt(h . (G h + g) + |c|^2)``, ``a = w / norm`` over its largest entry per ray, and per ray ``sum_k a_k h_k``
-    and ``sum_k a_k`` (float32; with ``has_peaks`` the largest ``w / norm``). Every activation stays in registers,
-    as a tuple of ``width / part`` column blocks: each layer is (width / part)^2 products of [rows, part] x
-    [part, part] tiles, so no [width, width] matrix is ever held in registers (at width 256, a whole one is 64
-    registers a thread beside the 128 of the accumulator: the kernel spilled)."""
+    """Program (ray block, group): ``rays_per_block`` whole rays (``samples`` rows each) of the group's activations
+    ``x`` (at ``x_ptr + group * group_stride``; 0: the groups share them), with ``has_group_bias`` the group's bias
+    and a ReLU first, then ``num_hidden`` hidden layers ``relu(h W^T + b)``, each row's norm
+    ``sqrt(h . (G h + g) + |c|^2)``, ``a = w / norm`` divided by its largest entry per ray, and per ray
+    ``sum_k a_k h_k`` and ``sum_k a_k`` (float32; with ``has_peaks`` each ray's largest ``w / norm``).
+
+    Every activation stays in registers, as a tuple of ``width / part`` column blocks: a layer is (width / part)^2
+    products of [rows, part] x [part, part] tiles, so no [width, width] matrix is ever held in registers (at width
+    256, a whole one is 64 registers a thread beside the accumulator's 128: the kernels that did spilled)."""
     group = tl.program_id(1).to(tl.int64)
     first_ray = tl.program_id(0).to(tl.int64) * rays_per_block
     local = tl.arange(0, block_rows)
@@ -137,14 +77,17 @@ def composite_head_kernel(
     rows = first_ray * samples + local
     cols = tl.arange(0, part)
     parts: tl.constexpr = width // part
-    dtype = pre_ptr.dtype.element_ty
+    dtype = x_ptr.dtype.element_ty
     h = ()
     for i in tl.static_range(parts):
-        x = tl.load(pre_ptr + rows[:, None] * width + i * part + cols[None, :], mask=valid[:, None], other=0.0)
-        x = x.to(tl.float32) + tl.load(group_bias_ptr + group * width + i * part + cols).to(tl.float32)[None, :]
-        h = h + (tl.maximum(x, 0.0).to(dtype),)
+        x = tl.load(x_ptr + group * group_stride + rows[:, None] * width + i * part + cols[None, :],
+                    mask=valid[:, None], other=0.0)  # fmt: skip
+        if has_group_bias:
+            x = x.to(tl.float32) + tl.load(group_bias_ptr + group * width + i * part + cols).to(tl.float32)[None, :]
+            x = tl.maximum(x, 0.0).to(dtype)
+        h = h + (x,)
     blocks = cols[:, None] * width + cols[None, :]  # one [part, part] tile of a [width, width] matrix
-    for layer in range(num_hidden):  # a loop, not unrolled: the compiler keeps fewer tiles live (no spills)
+    for layer in range(num_hidden):  # a loop, not unrolled: the compiler keeps fewer tiles live
         matrix = hidden_t_ptr + layer * width * width
         acc = ()
         for j in tl.static_range(parts):
@@ -156,7 +99,7 @@ def composite_head_kernel(
         for j in tl.static_range(parts):
             h = h + (tl.maximum(acc[j], 0.0).to(dtype),)
     squared = tl.full((block_rows,), 0.0, tl.float32)
-    for j in tl.static_range(parts):  # each column block of G h is summed into the norms at once (not held)
+    for j in tl.static_range(parts):  # each column block of G h goes into the norms at once (is not held)
         gh = tl.dot(h[0], tl.load(gram_ptr + j * part + blocks))
         for i in tl.static_range(1, parts):
             gh = tl.dot(h[i], tl.load(gram_ptr + i * part * width + j * part + blocks), gh)
@@ -166,6 +109,8 @@ def composite_head_kernel(
     sample = local - ray_of_row * samples
     w = tl.load(weights_ptr + ray * samples + sample, mask=valid, other=0.0).to(tl.float32)
     a = tl.where(valid, w / norms, 0.0)
+    # Each ray's weights as a row of A [rays, rows] (zero elsewhere), divided by the row's largest: the weighted sums
+    # are products A h on the tensor cores, in h's dtype with float32 accumulation (the torch route's bmm).
     ray_ids = tl.arange(0, block_rays)
     mine = tl.where(ray_of_row[None, :] == ray_ids[:, None], a[None, :], 0.0)
     peak = tl.reduce(mine, 1, _elementwise_max)
