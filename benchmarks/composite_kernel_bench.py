@@ -143,14 +143,14 @@ def bench_head(args, report: dict, tail_blocks, gram, gram_bias, bias_sq):
     rows = args.groups * rays * samples
     flop = rows * 2 * w * w * (len(hidden) + 1) + rays * samples * 2 * 192 * w  # hidden layers + Gram, first layer once
 
-    def layered():
+    def layered(part=None):
         x = torch.empty(args.groups, rays * samples, w, dtype=torch.half, device=dev)
         for i in range(args.groups):
             torch._addmm_activation(group_bias[i], features, first_t, out=x[i])
         x = x.view(-1, w)
         for weight_t, bias in hidden[:-1]:
             x = torch._addmm_activation(bias, x, weight_t)
-        return composite_tail(x, weights, gram, gram_bias, bias_sq, hidden[-1], "triton", blocks=tail_blocks)
+        return composite_tail(x, weights, gram, gram_bias, bias_sq, hidden[-1], "triton", blocks=tail_blocks, part=part)
 
     def fused(config, part):
         pre = features @ first_t
@@ -162,6 +162,10 @@ def bench_head(args, report: dict, tail_blocks, gram, gram_bias, bias_sq):
     runs = [{"route": "layered (cuBLAS layers + composite_tail)", "ms": time_ms(layered, args.repeats)}]
     runs[0]["tflops"] = flop / runs[0]["ms"] / 1e9
     print(json.dumps(runs[0]), flush=True)
+    whole = {"route": "layered, the tail's matrices whole (part = width)", "ms": time_ms(lambda: layered(w), 3)}
+    whole["tflops"] = flop / whole["ms"] / 1e9
+    runs.append(whole)
+    print(json.dumps(whole), flush=True)
     best = None
     for part, config in ((p, c) for p in HEAD_PARTS for c in HEAD_CONFIGS):
         entry = {"route": "composite_head", "config": config, "part": part}
