@@ -6,13 +6,15 @@
   float64 definition on a subset of rays;
 - the whole head (the first layer's bias and ReLU per scale, 3 hidden layers, norms, weighted sums): the layered
   route ``clip_composite`` takes with ``kernel_layers="last"`` (cuBLAS matmuls, then composite_tail) against
-  ``composite_head`` (every hidden layer in the kernel) at each launch configuration, with TFLOP/s and each one's
-  min cosine to the layered route.
+  ``composite_head`` (every hidden layer in the kernel) at each launch configuration and column block
+  (``HEAD_PARTS``), with TFLOP/s and each one's min cosine to the layered route; the layered route also with the
+  tail kernel's matrices whole (``part`` = width: the kernels before session 14 held them so, and spilled).
 
     python benchmarks/composite_kernel_bench.py --output out/composite_kernel_bench.json
 
 Prints ``BEST=rows,warps,stages`` (the fastest tail configuration that ran, for ``VQFF_COMPOSITE_BLOCKS``) and
-``BEST_HEAD=rows,warps,stages`` (for ``VQFF_COMPOSITE_HEAD_BLOCKS``).
+``BEST_HEAD=rows,warps,stages`` (for ``VQFF_COMPOSITE_HEAD_BLOCKS``, at the default column block). ``--head-only``
+skips the tail's sweep.
 """
 
 from __future__ import annotations
