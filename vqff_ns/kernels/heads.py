@@ -2,7 +2,9 @@
 
 For a linear last layer ``o = W h + c``, ``|o|^2 = h . (G h + g) + |c|^2`` with ``G = W^T W`` and ``g = 2 W^T c``.
 :func:`gram_quadratic_form` gives ``h . (G h + g)`` for every row of ``h``; :func:`composite_tail` runs the last
-hidden layer, those norms and each ray's weighted sum of the unit outputs' inputs in one pass.
+hidden layer, those norms and each ray's weighted sum of the unit outputs' inputs in one pass, and
+:func:`composite_head` every hidden layer from the first layer's per-sample products on. Both launch one Triton
+kernel (``heads_triton.composite_kernel``), whose activations stay in registers as [rows, 64] column blocks.
 """
 
 from __future__ import annotations
