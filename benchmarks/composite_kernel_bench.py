@@ -7,7 +7,7 @@
 - the whole head (the first layer's bias and ReLU per scale, 3 hidden layers, norms, weighted sums): the layered
   route ``clip_composite`` takes with ``kernel_layers="last"`` (cuBLAS matmuls, then composite_tail) against
   ``composite_head`` (every hidden layer in the kernel) at each launch configuration and column block
-  (``HEAD_PARTS``), with TFLOP/s and each one's min cosine to the layered route; the layered route also with the
+  (``HEAD_RUNS``), with TFLOP/s and each one's min cosine to the layered route; the layered route also with the
   tail kernel's matrices whole (``part`` = width: the kernels before session 14 held them so, and spilled).
 
     python benchmarks/composite_kernel_bench.py --output out/composite_kernel_bench.json
@@ -28,9 +28,18 @@ import torch
 from vqff_ns.kernels.heads import COMPOSITE_PART, composite_head, composite_tail, gram_quadratic_form
 
 CONFIGS = [(128, 8, 2), (128, 8, 1), (128, 4, 2), (64, 4, 2), (64, 8, 2), (64, 4, 3), (32, 4, 2)]
-HEAD_CONFIGS = [(128, 8, 2), (128, 8, 1), (64, 4, 2), (64, 8, 2)]
-HEAD_PARTS = [COMPOSITE_PART, 128, 256]
-"""composite_head's column blocks timed (``part``); ``BEST_HEAD`` is the fastest configuration at the default."""
+HEAD_RUNS = [
+    (COMPOSITE_PART, (128, 8, 2)),
+    (COMPOSITE_PART, (128, 8, 1)),
+    (COMPOSITE_PART, (64, 4, 2)),
+    (COMPOSITE_PART, (256, 16, 2)),
+    (32, (128, 8, 2)),
+    (32, (256, 16, 2)),
+    (128, (128, 8, 2)),
+    (256, (128, 8, 2)),
+]
+"""composite_head's (column block, launch configuration) pairs timed; ``BEST_HEAD`` is the fastest configuration at
+the default column block."""
 
 
 def torch_route(x, weights, gram, gram_bias, bias_sq, hidden):
@@ -169,7 +178,7 @@ def bench_head(args, report: dict, tail_blocks, gram, gram_bias, bias_sq):
     runs.append(whole)
     print(json.dumps(whole), flush=True)
     best = None
-    for part, config in ((p, c) for p in HEAD_PARTS for c in HEAD_CONFIGS):
+    for part, config in HEAD_RUNS:
         entry = {"route": "composite_head", "config": config, "part": part}
         try:
             sums, _ = fused(config, part)

@@ -89,15 +89,14 @@ def composite_kernel(
     blocks = cols[:, None] * width + cols[None, :]  # one [part, part] tile of a [width, width] matrix
     for layer in range(num_hidden):  # a loop, not unrolled: the compiler keeps fewer tiles live
         matrix = hidden_t_ptr + layer * width * width
-        acc = ()
+        out = ()
         for j in tl.static_range(parts):
             a = tl.dot(h[0], tl.load(matrix + j * part + blocks))
             for i in tl.static_range(1, parts):
                 a = tl.dot(h[i], tl.load(matrix + i * part * width + j * part + blocks), a)
-            acc = acc + (a + tl.load(hidden_bias_ptr + layer * width + j * part + cols).to(tl.float32)[None, :],)
-        h = ()
-        for j in tl.static_range(parts):
-            h = h + (tl.maximum(acc[j], 0.0).to(dtype),)
+            a += tl.load(hidden_bias_ptr + layer * width + j * part + cols).to(tl.float32)[None, :]
+            out = out + (tl.maximum(a, 0.0).to(dtype),)
+        h = out
     squared = tl.full((block_rows,), 0.0, tl.float32)
     for j in tl.static_range(parts):  # each column block of G h goes into the norms at once (is not held)
         gh = tl.dot(h[0], tl.load(gram_ptr + j * part + blocks))
