@@ -1,0 +1,109 @@
+"""The CLIP composite kernel compiled offline for a GPU architecture, no GPU needed (issue 25): registers, spills and
+shared memory per launch configuration, from ``ptxas -v`` on the PTX Triton generates.
+
+Triton compiles for a target without a driver; only the launch needs one. So a kernel's register pressure (spills to
+local memory are what made the session-13 kernels slow) can be checked on a CPU machine, and against the Triton
+release the GPU machines have (install it elsewhere and put it first on ``PYTHONPATH``):
+
+    python benchmarks/kernel_registers.py --output out/kernel_registers.json
+    PYTHONPATH=/tmp/triton36 python benchmarks/kernel_registers.py --arch 90
+
+Each row is (column block, rows, warps, stages, hidden layers in the kernel, the scale's bias first): the head
+(``composite_head``, 3 hidden layers, bias first) and the tail (``composite_tail``, the last hidden layer) at
+vqff-lerf's width 256 and 24 samples a ray. About 5-30 s a row on a laptop CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import subprocess
+import tempfile
+from pathlib import Path
+
+ROWS = [  # (part, block rows, warps, stages, num_hidden, has_group_bias)
+    (64, 128, 8, 2, 3, True),
+    (64, 256, 16, 2, 3, True),
+    (256, 128, 8, 2, 3, True),
+    (64, 128, 8, 2, 1, False),
+    (256, 128, 8, 2, 1, False),
+]
+POINTERS_16 = ("x_ptr", "hidden_t_ptr", "hidden_bias_ptr", "gram_ptr", "gram_bias_ptr")
+POINTERS_32 = ("group_bias_ptr", "weights_ptr", "sums_ptr", "totals_ptr", "peaks_ptr", "bias_sq_ptr")
+
+
+def compile_row(row: tuple, arch: int, width: int, samples: int) -> dict:
+    import triton
+    from triton.backends.compiler import GPUTarget
+    from triton.compiler import ASTSource
+
+    from vqff_ns.kernels import heads_triton
+
+    part, block_rows, warps, stages, num_hidden, group_bias = row
+    rays_per_block = block_rows // samples
+    constants = {
+        "width": width,
+        "part": part,
+        "samples": samples,
+        "num_hidden": num_hidden,
+        "rays_per_block": rays_per_block,
+        "block_rays": max(16, 1 << (rays_per_block - 1).bit_length()),
+        "block_rows": block_rows,
+        "has_group_bias": group_bias,
+        "has_peaks": False,
+    }
+    signature = {name: "*fp16" for name in POINTERS_16} | {name: "*fp32" for name in POINTERS_32}
+    signature |= {"num_rays": "i32", "group_stride": "i64"} | {name: "constexpr" for name in constants}
+    source = ASTSource(fn=triton.jit(heads_triton.composite_kernel), signature=signature, constexprs=constants)
+    kernel = triton.compile(
+        source, target=GPUTarget("cuda", arch, 32), options={"num_warps": warps, "num_stages": stages}
+    )
+    ptx = kernel.asm["ptx"]
+    ptxas = Path(triton.__file__).parent / "backends" / "nvidia" / "bin" / "ptxas"
+    suffix = "a" if arch >= 90 else ""
+    with tempfile.TemporaryDirectory() as tmp:
+        (Path(tmp) / "k.ptx").write_text(ptx)
+        info = subprocess.run(
+            [str(ptxas), "-v", f"--gpu-name=sm_{arch}{suffix}", f"{tmp}/k.ptx", "-o", f"{tmp}/k.o"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stderr
+    spills = re.search(r"(\d+) bytes spill stores, (\d+) bytes spill loads", info)
+    registers = re.search(r"Used (\d+) registers", info)
+    return {
+        "part": part,
+        "rows": block_rows,
+        "warps": warps,
+        "stages": stages,
+        "num_hidden": num_hidden,
+        "group_bias": group_bias,
+        "registers": int(registers.group(1)) if registers else None,
+        "spill_store_bytes": int(spills.group(1)) if spills else None,
+        "spill_load_bytes": int(spills.group(2)) if spills else None,
+        "shared_bytes": kernel.metadata.shared,
+        "wgmma": ptx.count("wgmma.mma_async"),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--arch", type=int, default=90, help="compute capability x 10 (90: H100/H200)")
+    parser.add_argument("--width", type=int, default=256)
+    parser.add_argument("--samples", type=int, default=24)
+    parser.add_argument("--output", type=Path, default=None)
+    args = parser.parse_args()
+    import triton
+
+    report = {"triton": triton.__version__, "arch": args.arch, "rows": []}
+    for row in ROWS:
+        report["rows"].append(compile_row(row, args.arch, args.width, args.samples))
+        print(json.dumps(report["rows"][-1]), flush=True)
+    if args.output is not None:
+        args.output.parent.mkdir(parents=True, exist_ok=True)
+        args.output.write_text(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()
