@@ -8,7 +8,7 @@
   route ``clip_composite`` takes with ``kernel_layers="last"`` (cuBLAS matmuls, then composite_tail) against
   ``composite_head`` (every hidden layer in the kernel) at each launch configuration and column block
   (``HEAD_RUNS``), with TFLOP/s and each one's min cosine to the layered route; the layered route also with the
-  tail kernel's matrices whole (``part`` = width: the kernels before session 14 held them so, and spilled).
+  tail kernel in 64-column blocks (``part`` = 64: no spills, but a wait for each tile product).
 
     python benchmarks/composite_kernel_bench.py --output out/composite_kernel_bench.json
 
@@ -31,12 +31,12 @@ CONFIGS = [(128, 8, 2), (128, 8, 1), (128, 4, 2), (64, 4, 2), (64, 8, 2), (64, 4
 HEAD_RUNS = [
     (COMPOSITE_PART, (128, 8, 2)),
     (COMPOSITE_PART, (128, 8, 1)),
-    (COMPOSITE_PART, (64, 4, 2)),
     (COMPOSITE_PART, (256, 16, 2)),
+    (64, (128, 8, 2)),
+    (64, (64, 4, 2)),
+    (64, (256, 16, 2)),
     (32, (128, 8, 2)),
-    (32, (256, 16, 2)),
     (128, (128, 8, 2)),
-    (256, (128, 8, 2)),
 ]
 """composite_head's (column block, launch configuration) pairs timed; ``BEST_HEAD`` is the fastest configuration at
 the default column block."""
@@ -173,10 +173,10 @@ def bench_head(args, report: dict, tail_blocks, gram, gram_bias, bias_sq):
     runs = [{"route": "layered (cuBLAS layers + composite_tail)", "ms": time_ms(layered, args.repeats)}]
     runs[0]["tflops"] = flop / runs[0]["ms"] / 1e9
     print(json.dumps(runs[0]), flush=True)
-    whole = {"route": "layered, the tail's matrices whole (part = width)", "ms": time_ms(lambda: layered(w), 3)}
-    whole["tflops"] = flop / whole["ms"] / 1e9
-    runs.append(whole)
-    print(json.dumps(whole), flush=True)
+    blocked = {"route": "layered, the tail in 64-column blocks (part = 64)", "ms": time_ms(lambda: layered(64), 3)}
+    blocked["tflops"] = flop / blocked["ms"] / 1e9
+    runs.append(blocked)
+    print(json.dumps(blocked), flush=True)
     best = None
     for part, config in HEAD_RUNS:
         entry = {"route": "composite_head", "config": config, "part": part}

@@ -2,8 +2,8 @@
 shared memory per launch configuration, from ``ptxas -v`` on the PTX Triton generates.
 
 Triton compiles for a target without a driver; only the launch needs one. So a kernel's register pressure (spills to
-local memory are what made the session-13 kernels slow) can be checked on a CPU machine, and against the Triton
-release the GPU machines have (install it elsewhere and put it first on ``PYTHONPATH``):
+local memory) and its waits for the tensor cores (``wgmma.wait_group``) can be checked on a CPU machine, and against
+the Triton release the GPU machines have (install it elsewhere and put it first on ``PYTHONPATH``):
 
     python benchmarks/kernel_registers.py --output out/kernel_registers.json
     PYTHONPATH=/tmp/triton36 python benchmarks/kernel_registers.py --arch 90
@@ -26,6 +26,7 @@ ROWS = [  # (part, block rows, warps, stages, num_hidden, has_group_bias)
     (64, 128, 8, 2, 3, True),
     (64, 256, 16, 2, 3, True),
     (256, 128, 8, 2, 3, True),
+    (256, 256, 16, 2, 3, True),
     (64, 128, 8, 2, 1, False),
     (256, 128, 8, 2, 1, False),
 ]
@@ -84,6 +85,7 @@ def compile_row(row: tuple, arch: int, width: int, samples: int) -> dict:
         "spill_load_bytes": int(spills.group(2)) if spills else None,
         "shared_bytes": kernel.metadata.shared,
         "wgmma": ptx.count("wgmma.mma_async"),
+        "wgmma_waits": ptx.count("wgmma.wait_group"),
     }
 
 

@@ -4,7 +4,7 @@ For a linear last layer ``o = W h + c``, ``|o|^2 = h . (G h + g) + |c|^2`` with 
 :func:`gram_quadratic_form` gives ``h . (G h + g)`` for every row of ``h``; :func:`composite_tail` runs the last
 hidden layer, those norms and each ray's weighted sum of the unit outputs' inputs in one pass, and
 :func:`composite_head` every hidden layer from the first layer's per-sample products on. Both launch one Triton
-kernel (``heads_triton.composite_kernel``), whose activations stay in registers as [rows, 64] column blocks.
+kernel (``heads_triton.composite_kernel``), whose activations stay in registers (as column blocks of ``part``).
 """
 
 from __future__ import annotations
@@ -358,9 +358,12 @@ def _launch_by_rays(
     raise AssertionError("unreachable: candidates is never empty and its last error is re-raised")
 
 
-COMPOSITE_PART = 64
-"""The composite kernel's column block: at width 256, 16 [rows, 64] x [64, 64] tile products a layer (with whole
-[256, 256] matrices in registers, the kernels spilled 0.3-1.5 kB a thread on sm_90, by ptxas)."""
+COMPOSITE_PART = 256
+"""The composite kernel's column block, capped at the width: whole matrices, one tile product a layer. Smaller blocks
+hold less in registers (at width 256 and 64-column blocks ptxas finds no spills for sm_90 where whole matrices
+spill 0.8 kB a thread in the head) but Triton waits for each of their tile products (32 waits in the tail vs 2), so
+which is faster is for a GPU to tell (``benchmarks/composite_kernel_bench.py`` times both); this default keeps the
+structure session 13 measured, with its spills gone from the layer loop (``benchmarks/kernel_registers.py``)."""
 
 COMPOSITE_BLOCKS: tuple[tuple[int, int, int], ...] = ((128, 8, 2), (64, 4, 2))
 """(rows, warps, stages) per program of the composite kernel on CUDA, tried in order: a configuration that needs
