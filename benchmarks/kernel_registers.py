@@ -57,9 +57,15 @@ def compile_row(row: tuple, arch: int, width: int, samples: int) -> dict:
     signature = {name: "*fp16" for name in POINTERS_16} | {name: "*fp32" for name in POINTERS_32}
     signature |= {"num_rays": "i32", "group_stride": "i64"} | {name: "constexpr" for name in constants}
     source = ASTSource(fn=triton.jit(heads_triton.composite_kernel), signature=signature, constexprs=constants)
-    kernel = triton.compile(
-        source, target=GPUTarget("cuda", arch, 32), options={"num_warps": warps, "num_stages": stages}
-    )
+    entry = {"part": part, "rows": block_rows, "warps": warps, "stages": stages, "num_hidden": num_hidden}
+    entry["group_bias"] = group_bias
+    try:
+        kernel = triton.compile(
+            source, target=GPUTarget("cuda", arch, 32), options={"num_warps": warps, "num_stages": stages}
+        )
+    except Exception as error:  # e.g. ptxas: too few registers a thread for an instruction at 16 warps
+        fatal = [line for line in str(error).splitlines() if "fatal" in line]
+        return entry | {"error": f"{type(error).__name__}: {(fatal or [str(error)[:200]])[0]}"}
     ptx = kernel.asm["ptx"]
     ptxas = Path(triton.__file__).parent / "backends" / "nvidia" / "bin" / "ptxas"
     suffix = "a" if arch >= 90 else ""
@@ -73,13 +79,7 @@ def compile_row(row: tuple, arch: int, width: int, samples: int) -> dict:
         ).stderr
     spills = re.search(r"(\d+) bytes spill stores, (\d+) bytes spill loads", info)
     registers = re.search(r"Used (\d+) registers", info)
-    return {
-        "part": part,
-        "rows": block_rows,
-        "warps": warps,
-        "stages": stages,
-        "num_hidden": num_hidden,
-        "group_bias": group_bias,
+    return entry | {
         "registers": int(registers.group(1)) if registers else None,
         "spill_store_bytes": int(spills.group(1)) if spills else None,
         "spill_load_bytes": int(spills.group(2)) if spills else None,

@@ -398,6 +398,38 @@ def test_composite_head_kernel_on_cuda_at_lerf_sizes():
         assert bool((peaks > 0).all()) and bool(torch.isfinite(peaks).all())
 
 
+def test_a_launch_configuration_the_gpu_cannot_take_falls_back_to_the_next():
+    """Triton's OutOfResources (shared memory) and PTXASError (registers) move on to the next configuration; any
+    other error, and the last configuration's, reach the caller."""
+    from vqff_ns.kernels.heads import _launch_by_rays
+
+    class OutOfResources(Exception):
+        pass
+
+    class PTXASError(Exception):
+        pass
+
+    tried = []
+
+    def launch(errors):
+        def run(rows, rays_per_block, block_rays, options):
+            tried.append((rows, rays_per_block, block_rays, options["num_warps"]))
+            if errors:
+                raise errors.pop(0)
+
+        return run
+
+    configurations = [(256, 16, 2), (256, 8, 2), (64, 4, 2)]
+    _launch_by_rays(
+        launch([OutOfResources("smem"), PTXASError("ptxas fatal")]), 24, torch.device("cuda"), configurations
+    )
+    assert tried == [(256, 10, 16, 16), (256, 10, 16, 8), (64, 2, 16, 4)]
+    with pytest.raises(ValueError, match="not a resource"):
+        _launch_by_rays(launch([ValueError("not a resource")]), 24, torch.device("cuda"), configurations)
+    with pytest.raises(PTXASError):
+        _launch_by_rays(launch([PTXASError("a"), PTXASError("b")]), 24, torch.device("cuda"), configurations[1:])
+
+
 def test_composite_blocks_from_the_environment(monkeypatch):
     from vqff_ns.kernels.heads import _blocks_from_environment
 

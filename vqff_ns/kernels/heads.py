@@ -336,8 +336,9 @@ def _launch_by_rays(
     variable: str = "VQFF_COMPOSITE_BLOCKS",
 ) -> None:
     """Launches a kernel of whole rays per program with the first launch configuration (rows, warps, stages) that
-    fits the GPU's shared memory: ``launch(block_rows, rays_per_block, block_rays, options)``; the configurations are
-    ``blocks``, else the environment's ``variable``, else :data:`COMPOSITE_BLOCKS`."""
+    fits the GPU (its shared memory, and registers enough for ptxas): ``launch(block_rows, rays_per_block,
+    block_rays, options)``; the configurations are ``blocks``, else the environment's ``variable``, else
+    :data:`COMPOSITE_BLOCKS`."""
     on_cuda = torch.device(device).type == "cuda"
     candidates = list(blocks or _blocks_from_environment(variable) or COMPOSITE_BLOCKS) if on_cuda else [(128, 0, 0)]
     for index, (block_rows, warps, stages) in enumerate(candidates):
@@ -352,11 +353,15 @@ def _launch_by_rays(
                 {**extra, **launch_options(device, exact=False)},
             )
             return
-        except Exception as error:  # too large for this GPU's shared memory: the next configuration
-            if type(error).__name__ != "OutOfResources" or index == len(candidates) - 1:
+        except Exception as error:  # a configuration this GPU or ptxas cannot take: the next one
+            if type(error).__name__ not in _UNFIT_CONFIGURATION or index == len(candidates) - 1:
                 raise
     raise AssertionError("unreachable: candidates is never empty and its last error is re-raised")
 
+
+_UNFIT_CONFIGURATION = ("OutOfResources", "PTXASError")
+"""Triton's errors for a launch configuration the GPU cannot take: more shared memory than it has, or (ptxas) fewer
+registers a thread than an instruction needs (e.g. 256 rows on 16 warps with whole matrices)."""
 
 COMPOSITE_PART = 256
 """The composite kernel's column block, capped at the width: whole matrices, one tile product a layer. Smaller blocks
@@ -366,8 +371,8 @@ which is faster is for a GPU to tell (``benchmarks/composite_kernel_bench.py`` t
 structure session 13 measured, with its spills gone from the layer loop (``benchmarks/kernel_registers.py``)."""
 
 COMPOSITE_BLOCKS: tuple[tuple[int, int, int], ...] = ((128, 8, 2), (64, 4, 2))
-"""(rows, warps, stages) per program of the composite kernel on CUDA, tried in order: a configuration that needs
-more shared memory than the GPU has (``OutOfResources``) falls back to the next."""
+"""(rows, warps, stages) per program of the composite kernel on CUDA, tried in order: a configuration the GPU cannot
+take (:data:`_UNFIT_CONFIGURATION`) falls back to the next."""
 
 
 def _blocks_from_environment(name: str = "VQFF_COMPOSITE_BLOCKS") -> list[tuple[int, int, int]] | None:
