@@ -310,7 +310,8 @@ def _composite(
     totals = torch.empty(groups * num_rays, dtype=torch.float32, device=x.device)
     x, gram, gram_bias = x.contiguous(), gram.contiguous(), gram_bias.contiguous()
     hidden_t, hidden_bias = hidden_t.contiguous(), hidden_bias.contiguous()
-    group_bias = group_bias.float().contiguous() if group_bias is not None else totals
+    has_group_bias = group_bias is not None
+    group_bias = group_bias.float().contiguous() if has_group_bias else totals  # any pointer: the kernel skips it
     weights = weights.float().contiguous()
     bias_sq = torch.as_tensor(bias_sq, dtype=torch.float32, device=x.device).reshape(1)
     kernel = compiled(heads_triton.composite_kernel, x.device)
@@ -320,7 +321,7 @@ def _composite(
             x, group_bias, hidden_t, hidden_bias, gram, gram_bias, weights, sums, totals,
             totals if peaks is None else peaks, bias_sq, num_rays, group_stride, width=width, part=part,
             samples=samples, num_hidden=num_hidden, rays_per_block=rays_per_block, block_rays=block_rays,
-            block_rows=block_rows, has_group_bias=group_bias is not totals, has_peaks=peaks is not None, **extra,
+            block_rows=block_rows, has_group_bias=has_group_bias, has_peaks=peaks is not None, **extra,
         )  # fmt: skip
 
     if groups:
