@@ -369,7 +369,8 @@ COMPOSITE_PART = 256
 hold less in registers (at width 256 and 64-column blocks ptxas finds no spills for sm_90 where whole matrices
 spill 0.8 kB a thread in the head) but Triton waits for each of their tile products (32 waits in the tail vs 2), so
 which is faster is for a GPU to tell (``benchmarks/composite_kernel_bench.py`` times both); this default keeps the
-structure session 13 measured, with its spills gone from the layer loop (``benchmarks/kernel_registers.py``)."""
+structure session 13 measured (offline, ``benchmarks/kernel_registers.py``: the tail no longer spills, the head's
+spills cut from 1.9 to 0.8 kB by the layer loop)."""
 
 COMPOSITE_BLOCKS: tuple[tuple[int, int, int], ...] = ((128, 8, 2), (64, 4, 2))
 """(rows, warps, stages) per program of the composite kernel on CUDA, tried in order: a configuration the GPU cannot

@@ -66,8 +66,8 @@ def composite_kernel(
     ``sum_k a_k h_k`` and ``sum_k a_k`` (float32; with ``has_peaks`` each ray's largest ``w / norm``).
 
     Every activation stays in registers, as a tuple of ``width / part`` column blocks: a layer is (width / part)^2
-    products of [rows, part] x [part, part] tiles, so no [width, width] matrix is ever held in registers (at width
-    256, a whole one is 64 registers a thread beside the accumulator's 128: the kernels that did spilled)."""
+    products of [rows, part] x [part, part] tiles, so with ``part < width`` no [width, width] matrix is held in
+    registers (at width 256, a whole one is 64 registers a thread beside the accumulator's 128)."""
     group = tl.program_id(1).to(tl.int64)
     first_ray = tl.program_id(0).to(tl.int64) * rays_per_block
     local = tl.arange(0, block_rows)
