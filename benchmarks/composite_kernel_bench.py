@@ -29,13 +29,13 @@ from vqff_ns.kernels.heads import COMPOSITE_PART, composite_head, composite_tail
 
 CONFIGS = [(128, 8, 2), (128, 8, 1), (128, 4, 2), (64, 4, 2), (64, 8, 2), (64, 4, 3), (32, 4, 2)]
 HEAD_RUNS = [
-    (COMPOSITE_PART, (128, 8, 2)),
     (COMPOSITE_PART, (128, 8, 1)),
-    (64, (128, 8, 2)),
-    (64, (64, 4, 2)),
-    (64, (256, 16, 2)),
-    (32, (128, 8, 2)),
-    (128, (128, 8, 2)),
+    (COMPOSITE_PART, (64, 4, 1)),
+    (64, (128, 8, 1)),
+    (64, (64, 4, 1)),
+    (64, (256, 16, 1)),
+    (32, (128, 8, 1)),
+    (128, (128, 8, 1)),
 ]
 """composite_head's (column block, launch configuration) pairs timed; ``BEST_HEAD`` is the fastest configuration at
 the default column block."""

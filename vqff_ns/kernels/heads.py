@@ -372,7 +372,7 @@ which is faster is for a GPU to tell (``benchmarks/composite_kernel_bench.py`` t
 structure session 13 measured (offline, ``benchmarks/kernel_registers.py``: the tail no longer spills, the head's
 spills cut from 1.9 to 0.8 kB by the layer loop)."""
 
-COMPOSITE_BLOCKS: tuple[tuple[int, int, int], ...] = ((128, 8, 2), (64, 4, 2))
+COMPOSITE_BLOCKS: tuple[tuple[int, int, int], ...] = ((128, 8, 1), (64, 4, 1))
 """(rows, warps, stages) per program of the composite kernel on CUDA, tried in order: a configuration the GPU cannot
 take (:data:`_UNFIT_CONFIGURATION`) falls back to the next."""
 
