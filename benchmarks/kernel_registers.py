@@ -23,12 +23,13 @@ import tempfile
 from pathlib import Path
 
 ROWS = [  # (part, block rows, warps, stages, num_hidden, has_group_bias)
-    (64, 128, 8, 2, 3, True),
-    (64, 256, 16, 2, 3, True),
     (256, 128, 8, 2, 3, True),
-    (256, 256, 16, 2, 3, True),
-    (64, 128, 8, 2, 1, False),
-    (256, 128, 8, 2, 1, False),
+    (256, 128, 8, 1, 3, True),
+    (64, 128, 8, 1, 3, True),
+    (256, 64, 4, 1, 3, True),
+    (64, 256, 16, 1, 3, True),
+    (256, 128, 8, 1, 1, False),
+    (64, 128, 8, 1, 1, False),
 ]
 POINTERS_16 = ("x_ptr", "hidden_t_ptr", "hidden_bias_ptr", "gram_ptr", "gram_bias_ptr")
 POINTERS_32 = ("group_bias_ptr", "weights_ptr", "sums_ptr", "totals_ptr", "peaks_ptr", "bias_sq_ptr")
@@ -56,7 +57,13 @@ def compile_row(row: tuple, arch: int, width: int, samples: int) -> dict:
     }
     signature = {name: "*fp16" for name in POINTERS_16} | {name: "*fp32" for name in POINTERS_32}
     signature |= {"num_rays": "i32", "group_stride": "i64"} | {name: "constexpr" for name in constants}
-    source = ASTSource(fn=triton.jit(heads_triton.composite_kernel), signature=signature, constexprs=constants)
+    # As a launch specializes them: torch's allocations are 16-byte aligned and the row counts multiples of 16 here.
+    # Without this hint the compiler cannot use asynchronous copies, so it does not pipeline the layer loop and the
+    # shared memory comes out 197 kB where the launch on an H200 asked 328 kB (session 15).
+    kernel_fn = triton.jit(heads_triton.composite_kernel)
+    divisible = POINTERS_16 + POINTERS_32 + ("num_rays", "group_stride")
+    attrs = {(kernel_fn.arg_names.index(name),): [["tt.divisibility", 16]] for name in divisible}
+    source = ASTSource(fn=kernel_fn, signature=signature, constexprs=constants, attrs=attrs)
     entry = {"part": part, "rows": block_rows, "warps": warps, "stages": stages, "num_hidden": num_hidden}
     entry["group_bias"] = group_bias
     try:
