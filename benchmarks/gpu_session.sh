@@ -103,10 +103,12 @@ speed-head)
     # timeout comes off one deadline so that the results come back inside the call.
     deadline=$((SECONDS + ${SESSION_S:-540}))
     left() { local t=$((deadline - SECONDS)); [ "$t" -gt "$1" ] && echo "$1" || echo $((t > 5 ? t : 5)); }
-    timeout "$(left 60)" python3 -m pytest -q -p no:cacheprovider tests/test_kernels.py -m gpu -k composite \
-        >"$OUT/kernel_tests.log" 2>&1; tail -1 "$OUT/kernel_tests.log"
-    timeout "$(left 110)" python3 benchmarks/composite_kernel_bench.py --head-only \
-        --output "$OUT/composite_kernel_bench.json" 2>"$OUT/composite_bench.log" | cut -c1-220
+    if [ -z "${SKIP_HEAD_BENCH:-}" ]; then  # set it to go straight to the run, the exports and the guard
+        timeout "$(left 60)" python3 -m pytest -q -p no:cacheprovider tests/test_kernels.py -m gpu -k composite \
+            >"$OUT/kernel_tests.log" 2>&1; tail -1 "$OUT/kernel_tests.log"
+        timeout "$(left 110)" python3 benchmarks/composite_kernel_bench.py --head-only \
+            --output "$OUT/composite_kernel_bench.json" 2>"$OUT/composite_bench.log" | cut -c1-220
+    fi
     timeout "$(left 130)" python3 benchmarks/lerf_benchmark.py --preset gpu --device cuda --skip-naive \
         --iterations "${SPEED_ITERS:-400}" --time-budget-s "${LERF_BUDGET_S:-40}" --kernel-backend triton \
         --scene-dir /tmp/lerf_scene --work-dir /tmp/lerf_runs --output "$OUT/lerf_train.json" \
