@@ -119,7 +119,7 @@ speed-head)
         --presets lossless paper --work-dir /tmp/export_head --output "$OUT/export_head.json" --quiet \
         2>"$OUT/export_head.log" | tail -8
     [ -n "$cfg" ] && timeout "$(left 200)" python3 benchmarks/lerf_render_profile.py --load-config "$cfg" \
-        --paths fused fused_all_layers --skip profile --views 4 --output "$OUT/lerf_render_profile.json" \
+        --paths ${HEAD_PROFILE_PATHS:-fused fused_all_layers} --skip profile --views 4 --output "$OUT/lerf_render_profile.json" \
         2>"$OUT/lerf_profile.log" | tail -14
     (cd "$OUT" && tar cf logs.tar ./*.log && rm -f ./*.log)
     ;;
