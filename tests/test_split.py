@@ -78,24 +78,54 @@ def test_finer_labels_split_on_the_feature_grid():
 
 
 def test_the_sorted_segment_sums_of_cuda_equal_the_cpu_index_add(monkeypatch):
-    """On CUDA the split sums superpixels by the local stage's sorted segment sums (the one-hot matmul it replaces
-    cost 0.25 s per lossless frame); both ways give the same sums (empty segments zero) and the same split."""
+    """On CUDA the split sums superpixels by sorted segment sums (the one-hot matmul they replaced cost 0.25 s per
+    lossless frame), the sort set up once per split: both ways give the same sums (empty segments zero), for every map
+    of a block, and the same split."""
     from vqff_ns.quantize import split
 
     g = torch.Generator().manual_seed(0)
-    rows, seg = torch.randn(500, 7, generator=g), torch.randint(0, 40, (500,), generator=g)
+    rows, seg = torch.randn(3, 500, 7, generator=g), torch.randint(0, 40, (500,), generator=g)
     seg[seg == 3] = 4  # segment 3 is empty
-    by_index_add = split._segment_sum(rows, seg, 41, sorted_sums=False)
-    by_sorted = split._segment_sum(rows, seg, 41, sorted_sums=True)
+    by_index_add = split._Segments(seg, 41, sorted_sums=False).sum(rows)
+    by_sorted = split._Segments(seg, 41, sorted_sums=True).sum(rows)
     torch.testing.assert_close(by_sorted, by_index_add, rtol=1e-6, atol=1e-6)
-    assert torch.equal(by_sorted[3], torch.zeros(7)) and torch.equal(by_sorted[40], torch.zeros(7))
+    assert torch.equal(by_sorted[:, 3], torch.zeros(3, 7)) and torch.equal(by_sorted[:, 40], torch.zeros(3, 7))
+    for m in range(3):  # a block's maps sum as each map alone
+        assert torch.equal(split._Segments(seg, 41, sorted_sums=True).sum(rows[m : m + 1])[0], by_sorted[m])
+    with pytest.raises(ValueError, match="past the 30 segments"):
+        split._Segments(seg, 30, sorted_sums=True)
     labels = np.repeat(np.repeat(np.arange(12, dtype=np.int32).reshape(3, 4), 6, axis=0), 6, axis=1)  # 18x24
     features = {"clip": torch.randn(2, 18, 24, 8, generator=g), "dino": torch.randn(1, 18, 24, 5, generator=g)}
     expected = split_superpixels(labels, 12, features, fraction=0.5)
-    original = split._segment_sum
-    monkeypatch.setattr(split, "_segment_sum", lambda r, s_, n: original(r, s_, n, sorted_sums=True))
+    original = split._Segments
+    monkeypatch.setattr(split, "_Segments", lambda s_, n: original(s_, n, sorted_sums=True))
     got = split_superpixels(labels, 12, features, fraction=0.5)
     assert got[1] == expected[1] > 12 and np.array_equal(got[0], expected[0])
+
+
+@pytest.mark.parametrize("label_size", [(18, 24), (36, 48)])
+def test_the_maps_taken_a_block_at_a_time_give_the_bits_of_one_map_at_a_time(monkeypatch, label_size):
+    """The split holds a set's scales in blocks (``MAX_SPLIT_ELEMENTS``); the variance and the split are the same bits
+    whether a block is one map or all of them, and at labels finer than the features."""
+    from vqff_ns.quantize import split
+
+    g = torch.Generator().manual_seed(1)
+    h, w = label_size
+    labels = np.repeat(np.repeat(np.arange(12, dtype=np.int32).reshape(3, 4), h // 3, axis=0), w // 4, axis=1)
+    ramp = torch.linspace(0.0, 3.0, 24)[None, None, :, None]
+    features = {"clip": torch.randn(5, 18, 24, 8, generator=g) + ramp, "dino": torch.randn(1, 18, 24, 5, generator=g)}
+    seg, pix, weight, _ = split._units(labels, 12, (18, 24), torch.device("cpu"))
+    results = []
+    for limit in (1, 1 << 26):  # one map a block; every map of a set in one block
+        monkeypatch.setitem(split.MAX_SPLIT_ELEMENTS, "cpu", limit)
+        blocks = list(split._map_blocks(features, pix))
+        assert len(blocks) == (6 if limit == 1 else 2)
+        unit_weight = None if pix is None else weight
+        variance = split.superpixel_variance(blocks, split._Segments(seg, 12), unit_weight)
+        results.append((variance, split_superpixels(labels, 12, features, fraction=0.5)))
+    (v1, s1), (v2, s2) = results
+    assert torch.equal(v1[0], v2[0]) and torch.equal(v1[1], v2[1])
+    assert s1[1] == s2[1] > 12 and np.array_equal(s1[0], s2[0])
 
 
 def test_off_returns_the_partition_itself():

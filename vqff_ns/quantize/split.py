@@ -26,7 +26,6 @@ from vqff_ns.quantize.local import (
     SuperpixelWeights,
     nearest_cells,
     normalize,
-    sorted_segment_sums,
     superpixel_feature_weights,
 )
 
@@ -51,42 +50,76 @@ def _units(
     return a.segments.to(device), a.pixels.to(device), a.weights.float().to(device), unit
 
 
-def _maps(features: dict[str, Float[Tensor, "M h w D"]]) -> Iterator[Tensor]:
-    """Every (set, scale) map as unit rows [h*w, D], one at a time (a frame's maps are not copied whole)."""
+MAX_SPLIT_ELEMENTS = {"cuda": 1 << 28, "cpu": 1 << 26}
+"""Most feature values the split holds per block of maps, by device (1 GiB of float32 on CUDA, 256 MiB elsewhere): a
+set's scales are taken a block at a time, so each step of the split runs once a block, not once a map (on CUDA the
+launches, not the bytes, were its cost), and its extra memory stays bounded."""
+
+
+def _map_blocks(features: dict[str, Float[Tensor, "M h w D"]], units: Tensor | None) -> Iterator[Tensor]:
+    """The frame's (set, scale) maps as normalized unit rows, a block of a set's scales at a time: [B, U, D], U the
+    pixels (``units`` None) or the feature pixels ``units`` (a frame's maps are never copied whole)."""
     for feat in features.values():
         m, h, w, d = feat.shape
-        for i in range(m):
-            yield normalize(feat[i].reshape(h * w, d).float())
+        rows = h * w if units is None else units.numel()
+        limit = MAX_SPLIT_ELEMENTS.get(feat.device.type, MAX_SPLIT_ELEMENTS["cpu"])
+        step = max(1, limit // max(1, rows * d))
+        for start in range(0, m, step):
+            block = feat[start : start + step].reshape(-1, h * w, d)
+            yield normalize((block if units is None else block[:, units]).float())
 
 
-def _segment_sum(
-    rows: Float[Tensor, "U D"], seg: Int[Tensor, " U"], segments: int, sorted_sums: bool | None = None
-) -> Float[Tensor, "S D"]:
-    """Per segment, the sum of its rows: ``index_add_`` on the CPU; on CUDA (``sorted_sums`` None: by device) the
-    local stage's sorted segment sums (no float atomics: the same bits every run). A dense one-hot matmul here cost
-    the lossless export 0.25 s per 240x320 frame on an H200 (a 2048 x 76,800 one-hot per map and scale)."""
-    if sorted_sums is None:
-        sorted_sums = rows.device.type == "cuda"
-    if sorted_sums:
-        return sorted_segment_sums(rows[None], segments, seg)[0]
-    return torch.zeros(segments, rows.shape[1], dtype=rows.dtype, device=rows.device).index_add_(0, seg, rows)
+def _sum_over_maps(blocks: Iterable[Float[Tensor, "B U"]]) -> Float[Tensor, " U"]:
+    """Per-map values added map by map, in order (the bits of adding one map's at a time)."""
+    total = None
+    for block in blocks:
+        for row in block:
+            total = row if total is None else total + row
+    return total
+
+
+class _Segments:
+    """Units' segment ids and what summing rows by them needs, set up once for all of a split's sums: on CUDA (or
+    with ``sorted_sums``) the units in segment order and the run lengths for ``torch.segment_reduce`` (no float
+    atomics, so the same bits every run; the sort and the lengths' device sync happen once, not once a map and sum),
+    on the CPU ``index_add_``. (A dense one-hot matmul here cost the lossless export 0.25 s per 240x320 frame on an
+    H200.)"""
+
+    def __init__(self, seg: Int[Tensor, " U"], count: int, sorted_sums: bool | None = None) -> None:
+        self.seg, self.count = seg, int(count)
+        self.sorted = seg.device.type == "cuda" if sorted_sums is None else bool(sorted_sums)
+        if self.sorted:
+            self.order = torch.argsort(seg, stable=True)
+            self.lengths = torch.bincount(seg, minlength=self.count)
+            if self.lengths.numel() != self.count:
+                raise ValueError(f"segment ids reach {self.lengths.numel() - 1}, past the {self.count} segments")
+
+    def sum(self, rows: Float[Tensor, "B U D"]) -> Float[Tensor, "B S D"]:
+        """Per segment, the sum of its rows, in each map of the block (empty segments: zero)."""
+        if self.sorted:
+            lengths = self.lengths.expand(rows.shape[0], -1).contiguous()
+            return torch.segment_reduce(rows[:, self.order], "sum", lengths=lengths, axis=1, unsafe=True)
+        out = torch.zeros(rows.shape[0], self.count, rows.shape[2], dtype=rows.dtype, device=rows.device)
+        return out.index_add_(1, self.seg, rows)
 
 
 def superpixel_variance(
-    maps: Iterable[Tensor], seg: Tensor, pix: Tensor | None, weight: Tensor, segments: int
+    blocks: Iterable[Tensor], segments: _Segments, weight: Tensor | None
 ) -> tuple[Float[Tensor, " S"], Float[Tensor, " S"]]:
-    """(variance: mean over maps of 1 - |weighted spherical mean|, pixel weight) of every superpixel; ``pix`` None:
-    unit j is feature pixel j, weight 1."""
-    device = seg.device
-    total = torch.zeros(segments, dtype=torch.float64, device=device).index_add_(0, seg, weight.double())
-    variance = torch.zeros(segments, dtype=torch.float64, device=device)
-    count = 0
-    for flat in maps:
-        rows = flat if pix is None else flat[pix] * weight[:, None]
-        sums = _segment_sum(rows, seg, segments)
-        variance += 1.0 - sums.norm(dim=1).double() / total.clamp_min(1e-12)
-        count += 1
-    return (variance / max(1, count)).clamp_min(0.0), total
+    """(variance: mean over maps of 1 - |weighted spherical mean|, pixel weight) of every superpixel from the maps'
+    unit rows in blocks (:func:`_map_blocks`); ``weight`` per unit, None: each unit a pixel of weight 1."""
+    seg = segments.seg
+    ones = torch.ones(seg.numel(), dtype=torch.float64, device=seg.device)
+    unit_weight = ones if weight is None else weight.double()
+    total = torch.zeros(segments.count, dtype=torch.float64, device=seg.device).index_add_(0, seg, unit_weight)
+    variance = torch.zeros(segments.count, dtype=torch.float64, device=seg.device)
+    maps = 0
+    for rows in blocks:
+        norms = segments.sum(rows if weight is None else rows * weight[None, :, None]).norm(dim=2).double()
+        for norm in norms:  # map by map, as the mean is defined
+            variance += 1.0 - norm / total.clamp_min(1e-12)
+        maps += norms.shape[0]
+    return (variance / max(1, maps)).clamp_min(0.0), total
 
 
 def _segment_argmin(values: Tensor, seg: Tensor, segments: int) -> Tensor:
@@ -128,7 +161,8 @@ def split_superpixels(
     labels = np.asarray(labels)
     device = first.device
     seg, pix, weight, pixel_unit = _units(labels, segments, size, device)
-    variance, total = superpixel_variance(_maps(features), seg, pix, weight, segments)
+    by_segment = _Segments(seg, segments)
+    variance, total = superpixel_variance(_map_blocks(features, pix), by_segment, None if pix is None else weight)
     units_per_segment = torch.bincount(seg, minlength=segments)
     distortion = total * variance
     eligible = (variance > min_variance) & (units_per_segment >= 2)
@@ -144,21 +178,25 @@ def split_superpixels(
     useg, uw = rank[seg[selected]], weight[selected]
     upix = chosen_units if pix is None else pix[selected]
     n = chosen.numel()
-    rows = [flat[upix] for flat in _maps(features)]  # [U, D] per map: the chosen superpixels' units only
+    by_half = _Segments(useg, n)
+    rows = list(_map_blocks(features, upix))  # [B, U, D] blocks: the chosen superpixels' units only
 
     def centroids(mask: Tensor) -> list[Tensor]:
-        w = (uw * mask)[:, None]
-        return [normalize(_segment_sum(r * w, useg, n)) for r in rows]
+        w = (uw * mask)[None, :, None]
+        return [normalize(by_half.sum(r * w)) for r in rows]
+
+    def dots(centres: list[Tensor], index: Tensor) -> Tensor:
+        """Each unit's dot product with its row ``index`` of ``centres`` (blocks like ``rows``), over all maps."""
+        return _sum_over_maps((r * c[:, index]).sum(2) for r, c in zip(rows, centres, strict=True))
 
     # Seeds: the unit farthest from the superpixel's mean, then the unit farthest from that one.
-    mean = centroids(torch.ones_like(uw))
-    a = _segment_argmin(sum((r * c[useg]).sum(1) for r, c in zip(rows, mean, strict=True)), useg, n)
-    b = _segment_argmin(sum((r * r[a][useg]).sum(1) for r in rows), useg, n)
-    ca, cb = [r[a] for r in rows], [r[b] for r in rows]
+    a = _segment_argmin(dots(centroids(torch.ones_like(uw)), useg), useg, n)
+    b = _segment_argmin(dots(rows, a[useg]), useg, n)
+    ca, cb = [r[:, a] for r in rows], [r[:, b] for r in rows]
     side = torch.zeros(useg.numel(), dtype=torch.bool, device=device)
     for _ in range(SPLIT_ITERATIONS):
         diff = [x - y for x, y in zip(cb, ca, strict=True)]  # gathered once per unit: (x - y)[u] = x[u] - y[u]
-        side = sum((r * g[useg]).sum(1) for r, g in zip(rows, diff, strict=True)) > 0
+        side = dots(diff, useg) > 0
         ca, cb = centroids((~side).to(uw.dtype)), centroids(side.to(uw.dtype))
     # A superpixel whose 2-means left one side empty stays whole.
     moved = torch.bincount(useg[side], minlength=n)
