@@ -8,7 +8,8 @@
   route ``clip_composite`` takes with ``kernel_layers="last"`` (cuBLAS matmuls, then composite_tail) against
   ``composite_head`` (every hidden layer in the kernel) at each launch configuration and column block
   (``HEAD_RUNS``), with TFLOP/s and each one's min cosine to the layered route; the layered route also with the
-  tail kernel in 64-column blocks (``part`` = 64: no spills, but a wait for each tile product).
+  tail kernel in 64-column blocks (``part`` = 64: no spills, but a wait for each tile product) and with its weight
+  tiles through tensor descriptors (``LAYERED_RUNS``; TMA loads into shared memory, as some ``HEAD_RUNS`` do).
 
     python benchmarks/composite_kernel_bench.py --output out/composite_kernel_bench.json
 
@@ -28,17 +29,21 @@ import torch
 from vqff_ns.kernels.heads import COMPOSITE_PART, composite_head, composite_tail, gram_quadratic_form
 
 CONFIGS = [(128, 8, 2), (128, 8, 1), (128, 4, 2), (64, 4, 2), (64, 8, 2), (64, 4, 3), (32, 4, 2)]
-HEAD_RUNS = [
-    (COMPOSITE_PART, (128, 8, 1)),
-    (COMPOSITE_PART, (64, 4, 1)),
-    (64, (128, 8, 1)),
-    (64, (64, 4, 1)),
-    (64, (256, 16, 1)),
-    (32, (128, 8, 1)),
-    (128, (128, 8, 1)),
+HEAD_RUNS = [  # (column block, launch configuration, weight tiles through tensor descriptors)
+    (COMPOSITE_PART, (128, 8, 1), False),
+    (COMPOSITE_PART, (64, 4, 1), False),
+    (64, (128, 8, 1), False),
+    (64, (256, 16, 1), False),
+    (128, (128, 8, 1), False),
+    (COMPOSITE_PART, (128, 8, 1), True),
+    (128, (128, 8, 1), True),
+    (64, (128, 8, 1), True),
+    (64, (128, 8, 2), True),
 ]
-"""composite_head's (column block, launch configuration) pairs timed; ``BEST_HEAD`` is the fastest configuration at
-the default column block."""
+"""composite_head's (column block, launch configuration, descriptors) runs timed; ``BEST_HEAD`` is the fastest
+configuration at the default column block and weight loads."""
+LAYERED_RUNS = [(64, False), (None, True), (64, True)]
+"""The layered route's tail also timed with these (column block, weight tiles through tensor descriptors)."""
 
 
 def torch_route(x, weights, gram, gram_bias, bias_sq, hidden):
@@ -153,44 +158,52 @@ def bench_head(args, report: dict, tail_blocks, gram, gram_bias, bias_sq):
     rows = args.groups * rays * samples
     flop = rows * 2 * w * w * (len(hidden) + 1) + rays * samples * 2 * 192 * w  # hidden layers + Gram, first layer once
 
-    def layered(part=None):
+    def layered(part=None, descriptors=False):
         x = torch.empty(args.groups, rays * samples, w, dtype=torch.half, device=dev)
         for i in range(args.groups):
             torch._addmm_activation(group_bias[i], features, first_t, out=x[i])
         x = x.view(-1, w)
         for weight_t, bias in hidden[:-1]:
             x = torch._addmm_activation(bias, x, weight_t)
-        return composite_tail(x, weights, gram, gram_bias, bias_sq, hidden[-1], "triton", blocks=tail_blocks, part=part)
+        return composite_tail(
+            x, weights, gram, gram_bias, bias_sq, hidden[-1], "triton", blocks=tail_blocks, part=part,
+            weight_descriptors=descriptors,
+        )  # fmt: skip
 
-    def fused(config, part):
+    def fused(config, part, descriptors):
         pre = features @ first_t
         return composite_head(
-            pre, group_bias, hidden, weights, gram, gram_bias, bias_sq, "triton", blocks=[config], part=part
-        )
+            pre, group_bias, hidden, weights, gram, gram_bias, bias_sq, "triton", blocks=[config], part=part,
+            weight_descriptors=descriptors,
+        )  # fmt: skip
+
+    def to_layered(sums) -> float:
+        cosine = torch.nn.functional.cosine_similarity(sums.double(), reference.double(), dim=-1)
+        return float(cosine[reference.norm(dim=-1) > 0].min())
+
+    def timed(entry: dict, run) -> dict:
+        try:
+            entry["min_cosine_to_layered"] = to_layered(run()[0])
+            entry["ms"] = time_ms(run, args.repeats)
+            entry["tflops"] = flop / entry["ms"] / 1e9
+        except Exception as error:  # a configuration this GPU cannot run
+            entry["error"] = f"{type(error).__name__}: {str(error)[:200]}"
+        print(json.dumps(entry), flush=True)
+        return entry
 
     reference, _ = layered()
     runs = [{"route": "layered (cuBLAS layers + composite_tail)", "ms": time_ms(layered, args.repeats)}]
     runs[0]["tflops"] = flop / runs[0]["ms"] / 1e9
     print(json.dumps(runs[0]), flush=True)
-    blocked = {"route": "layered, the tail in 64-column blocks (part = 64)", "ms": time_ms(lambda: layered(64), 3)}
-    blocked["tflops"] = flop / blocked["ms"] / 1e9
-    runs.append(blocked)
-    print(json.dumps(blocked), flush=True)
+    for part, descriptors in LAYERED_RUNS:
+        entry = {"route": "layered", "tail_part": part, "weight_descriptors": descriptors}
+        runs.append(timed(entry, lambda p=part, d=descriptors: layered(p, d)))
     best = None
-    for part, config in HEAD_RUNS:
-        entry = {"route": "composite_head", "config": config, "part": part}
-        try:
-            sums, _ = fused(config, part)
-            cosine = torch.nn.functional.cosine_similarity(sums.double(), reference.double(), dim=-1)
-            entry["min_cosine_to_layered"] = float(cosine[reference.norm(dim=-1) > 0].min())
-            entry["ms"] = time_ms(lambda c=config, p=part: fused(c, p), args.repeats)
-            entry["tflops"] = flop / entry["ms"] / 1e9
-            if part == COMPOSITE_PART and (best is None or entry["ms"] < best[1]):
-                best = (config, entry["ms"])
-        except Exception as error:  # a configuration this GPU cannot run
-            entry["error"] = f"{type(error).__name__}: {str(error)[:200]}"
-        runs.append(entry)
-        print(json.dumps(entry), flush=True)
+    for part, config, descriptors in HEAD_RUNS:
+        entry = {"route": "composite_head", "config": config, "part": part, "weight_descriptors": descriptors}
+        runs.append(timed(entry, lambda c=config, p=part, d=descriptors: fused(c, p, d)))
+        if part == COMPOSITE_PART and not descriptors and "ms" in entry and (best is None or entry["ms"] < best[1]):
+            best = (config, entry["ms"])
     report["head"] = {"flop_per_pass": flop, "runs": runs}
     return None if best is None else best[0]
 

@@ -8,9 +8,10 @@ the Triton release the GPU machines have (install it elsewhere and put it first 
     python benchmarks/kernel_registers.py --output out/kernel_registers.json
     PYTHONPATH=/tmp/triton36 python benchmarks/kernel_registers.py --arch 90
 
-Each row is (column block, rows, warps, stages, hidden layers in the kernel, the scale's bias first): the head
-(``composite_head``, 3 hidden layers, bias first) and the tail (``composite_tail``, the last hidden layer) at
-vqff-lerf's width 256 and 24 samples a ray. About 5-30 s a row on a laptop CPU.
+Each row is (column block, rows, warps, stages, hidden layers in the kernel, the scale's bias first, weight tiles
+through tensor descriptors): the head (``composite_head``, 3 hidden layers, bias first) and the tail
+(``composite_tail``, the last hidden layer) at vqff-lerf's width 256 and 24 samples a ray. About 5-30 s a row on a
+laptop CPU.
 """
 
 from __future__ import annotations
@@ -22,16 +23,22 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-ROWS = [  # (part, block rows, warps, stages, num_hidden, has_group_bias)
-    (256, 128, 8, 2, 3, True),
-    (256, 128, 8, 1, 3, True),
-    (64, 128, 8, 1, 3, True),
-    (256, 64, 4, 1, 3, True),
-    (64, 256, 16, 1, 3, True),
-    (256, 128, 8, 1, 1, False),
-    (64, 128, 8, 1, 1, False),
+ROWS = [  # (part, block rows, warps, stages, num_hidden, has_group_bias, weight tiles through tensor descriptors)
+    (256, 128, 8, 2, 3, True, False),
+    (256, 128, 8, 1, 3, True, False),
+    (64, 128, 8, 1, 3, True, False),
+    (256, 64, 4, 1, 3, True, False),
+    (64, 256, 16, 1, 3, True, False),
+    (256, 128, 8, 1, 1, False, False),
+    (64, 128, 8, 1, 1, False, False),
+    (256, 128, 8, 1, 3, True, True),
+    (128, 128, 8, 1, 3, True, True),
+    (64, 128, 8, 1, 3, True, True),
+    (256, 128, 8, 1, 1, False, True),
+    (64, 128, 8, 1, 1, False, True),
 ]
 POINTERS_16 = ("x_ptr", "hidden_t_ptr", "hidden_bias_ptr", "gram_ptr", "gram_bias_ptr")
+WEIGHT_POINTERS = ("hidden_t_ptr", "gram_ptr")
 POINTERS_32 = ("group_bias_ptr", "weights_ptr", "sums_ptr", "totals_ptr", "peaks_ptr", "bias_sq_ptr")
 
 
@@ -42,7 +49,7 @@ def compile_row(row: tuple, arch: int, width: int, samples: int) -> dict:
 
     from vqff_ns.kernels import heads_triton
 
-    part, block_rows, warps, stages, num_hidden, group_bias = row
+    part, block_rows, warps, stages, num_hidden, group_bias, descriptors = row
     rays_per_block = block_rows // samples
     constants = {
         "width": width,
@@ -54,17 +61,22 @@ def compile_row(row: tuple, arch: int, width: int, samples: int) -> dict:
         "block_rows": block_rows,
         "has_group_bias": group_bias,
         "has_peaks": False,
+        "weight_descriptors": descriptors,
     }
     signature = {name: "*fp16" for name in POINTERS_16} | {name: "*fp32" for name in POINTERS_32}
+    if descriptors:  # [part, part] tiles of the weight matrices (the launcher's TensorDescriptors)
+        signature |= {name: f"tensordesc<fp16[{part},{part}]>" for name in WEIGHT_POINTERS}
     signature |= {"num_rays": "i32", "group_stride": "i64"} | {name: "constexpr" for name in constants}
     # As a launch specializes them: torch's allocations are 16-byte aligned and the row counts multiples of 16 here.
     # Without this hint the compiler cannot use asynchronous copies, so it does not pipeline the layer loop and the
     # shared memory comes out 197 kB where the launch on an H200 asked 328 kB (session 15).
     kernel_fn = triton.jit(heads_triton.composite_kernel)
-    divisible = POINTERS_16 + POINTERS_32 + ("num_rays", "group_stride")
+    pointers = [name for name in POINTERS_16 + POINTERS_32 if not (descriptors and name in WEIGHT_POINTERS)]
+    divisible = (*pointers, "num_rays", "group_stride")
     attrs = {(kernel_fn.arg_names.index(name),): [["tt.divisibility", 16]] for name in divisible}
     source = ASTSource(fn=kernel_fn, signature=signature, constexprs=constants, attrs=attrs)
     entry = {"part": part, "rows": block_rows, "warps": warps, "stages": stages, "num_hidden": num_hidden}
+    entry["weight_descriptors"] = descriptors
     entry["group_bias"] = group_bias
     try:
         kernel = triton.compile(

@@ -335,6 +335,41 @@ def test_composite_head_is_the_tail_after_the_first_layers(groups, rays, samples
         composite_head(pre, group_bias, hidden, weights, gram, gram_bias, bias_sq, "triton", part=8)
 
 
+@pytest.mark.parametrize(("width", "part"), [(32, 16), (16, None)])
+def test_weight_tiles_through_tensor_descriptors_give_the_pointer_loads_bits(monkeypatch, width, part):
+    """The composite kernel's weight tiles loaded through tensor descriptors (TMA on a GPU; interpreted here) are the
+    same tiles as through pointers: both functions give the same bits either way; the environment picks the default
+    and a bad value is refused."""
+    from vqff_ns.kernels.heads import composite_weight_descriptors
+
+    g = torch.Generator().manual_seed(width)
+    rays, samples, groups = 5, 7, 2
+    pre = torch.randn(rays * samples, width, generator=g)
+    group_bias = torch.randn(groups, width, generator=g)
+    weights = torch.rand(rays, samples, generator=g)
+    out_w, out_b = torch.randn(24, width, generator=g) / width**0.5, torch.randn(24, generator=g)
+    gram, gram_bias, bias_sq = out_w.T @ out_w, 2 * out_w.T @ out_b, float(out_b.square().sum())
+    hidden = [(torch.randn(width, width, generator=g) / width**0.5, torch.randn(width, generator=g)) for _ in range(2)]
+    x = torch.randn(groups * rays * samples, width, generator=g).relu()
+    for last in (hidden[-1], None):
+        by_pointers = composite_tail(x, weights, gram, gram_bias, bias_sq, last, "triton", part=part)
+        by_descriptors = composite_tail(
+            x, weights, gram, gram_bias, bias_sq, last, "triton", part=part, weight_descriptors=True
+        )
+        assert all(torch.equal(a, b) for a, b in zip(by_pointers, by_descriptors, strict=True))
+    args = (pre, group_bias, hidden, weights, gram, gram_bias, bias_sq, "triton")
+    by_pointers = composite_head(*args, part=part, weight_descriptors=False)
+    monkeypatch.setenv("VQFF_COMPOSITE_WEIGHT_LOADS", "descriptors")
+    assert composite_weight_descriptors("cpu") and not composite_weight_descriptors("cpu", False)
+    by_descriptors = composite_head(*args, part=part)  # the environment's choice
+    assert all(torch.equal(a, b) for a, b in zip(by_pointers, by_descriptors, strict=True))
+    monkeypatch.setenv("VQFF_COMPOSITE_WEIGHT_LOADS", "pointers")
+    assert not composite_weight_descriptors("cpu")
+    monkeypatch.setenv("VQFF_COMPOSITE_WEIGHT_LOADS", "tma")
+    with pytest.raises(InputError, match="VQFF_COMPOSITE_WEIGHT_LOADS='tma': give 'descriptors' or 'pointers'"):
+        composite_head(*args, part=part)
+
+
 @pytest.mark.gpu
 def test_gram_kernel_on_cuda_half_and_float32():
     """float16 runs the kernel; float32 (heads without autocast) takes the reference under auto (its tiles would
@@ -387,13 +422,15 @@ def test_composite_head_kernel_on_cuda_at_lerf_sizes():
         x = (x @ w.double() + b.double()).relu()
     sums, totals = _composite_tail_exact(x, weights, out_w, out_b, hidden[-1])
     half = [(w.half(), b.half()) for w, b in hidden]
-    for backend in ("triton", "torch"):
+    hopper = torch.cuda.get_device_capability()[0] >= 9  # weight tiles through tensor descriptors (TMA) there
+    for backend, descriptors in [("triton", False), ("torch", False)] + [("triton", True)] * hopper:
         peaks = torch.empty(3 * 1000, device="cuda")
         got_sums, got_totals = composite_head(
-            pre.half(), group_bias, half, weights, gram.half(), gram_bias.half(), bias_sq, backend, peaks=peaks
-        )
+            pre.half(), group_bias, half, weights, gram.half(), gram_bias.half(), bias_sq, backend, peaks=peaks,
+            weight_descriptors=descriptors,
+        )  # fmt: skip
         cosine = torch.nn.functional.cosine_similarity(got_sums.double(), sums, dim=-1)
-        assert float(cosine.min()) > 0.9999, backend
+        assert float(cosine.min()) > 0.9999, (backend, descriptors)
         torch.testing.assert_close(got_totals.double(), totals, rtol=2e-3, atol=2e-3)
         assert bool((peaks > 0).all()) and bool(torch.isfinite(peaks).all())
 

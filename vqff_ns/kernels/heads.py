@@ -128,6 +128,7 @@ def composite_tail(
     blocks: Sequence[tuple[int, int, int]] | None = None,
     peaks: Float[Tensor, " G"] | None = None,
     part: int | None = None,
+    weight_descriptors: bool | None = None,
 ) -> tuple[Float[Tensor, "G H"], Float[Tensor, " G"]]:
     """The CLIP composite's tail in one pass over the activations (``VQFFLanguageField.clip_composite``): for rows
     ``x`` = G groups (scales) x R rays x K samples of hidden activations, optionally the last hidden layer
@@ -152,6 +153,8 @@ def composite_tail(
             weights: ``sum_k w_k / norm_k = totals * peaks``).
         part: the Triton kernel's column block (a power of two >= 16 dividing H; default :data:`COMPOSITE_PART`,
             or H if smaller): a layer is (H / part)^2 tile products.
+        weight_descriptors: the Triton kernel loads the weight tiles through tensor descriptors (the tensor memory
+            accelerator: Hopper or newer on CUDA) rather than pointers; default :func:`composite_weight_descriptors`.
 
     Returns:
         sums [G R, H] and totals [G R], float32.
@@ -180,7 +183,7 @@ def composite_tail(
     hidden_t, hidden_bias = (hidden[0][None], hidden[1][None]) if hidden is not None else (gram[None], gram_bias[None])
     return _composite(
         x, None, hidden_t, hidden_bias, int(hidden is not None), weights, gram, gram_bias, bias_sq, groups,
-        num_rays * samples * width, blocks, "VQFF_COMPOSITE_BLOCKS", peaks, part,
+        num_rays * samples * width, blocks, "VQFF_COMPOSITE_BLOCKS", peaks, part, weight_descriptors,
     )  # fmt: skip
 
 
@@ -215,6 +218,7 @@ def composite_head(
     blocks: Sequence[tuple[int, int, int]] | None = None,
     peaks: Float[Tensor, " G"] | None = None,
     part: int | None = None,
+    weight_descriptors: bool | None = None,
 ) -> tuple[Float[Tensor, "G H"], Float[Tensor, " G"]]:
     """The CLIP composite from the first layer's products on (``VQFFLanguageField.clip_composite``): for
     ``pre`` = the first layer's per-sample products ``W_f f`` of R rays x K samples (rows ordered (ray, sample)),
@@ -232,7 +236,7 @@ def composite_head(
         weights, gram, gram_bias, bias_sq, backend, peaks: as :func:`composite_tail`.
         blocks: as :func:`composite_tail`'s (default: ``VQFF_COMPOSITE_HEAD_BLOCKS`` if set, else
             :data:`COMPOSITE_BLOCKS`).
-        part: as :func:`composite_tail`'s.
+        part, weight_descriptors: as :func:`composite_tail`'s.
 
     Returns:
         sums [G R, H] and totals [G R] (group-major), float32.
@@ -264,7 +268,7 @@ def composite_head(
     hidden_bias = torch.stack([b for _, b in hidden])
     return _composite(
         pre, group_bias, hidden_t, hidden_bias, len(hidden), weights, gram, gram_bias, bias_sq, groups, 0, blocks,
-        "VQFF_COMPOSITE_HEAD_BLOCKS", peaks, part,
+        "VQFF_COMPOSITE_HEAD_BLOCKS", peaks, part, weight_descriptors,
     )  # fmt: skip
 
 
@@ -298,6 +302,7 @@ def _composite(
     variable: str,
     peaks: Tensor | None,
     part: int,
+    weight_descriptors: bool | None,
 ) -> tuple[Tensor, Tensor]:
     """Launches ``heads_triton.composite_kernel`` over (ray blocks, groups) for :func:`composite_tail` (each group's
     rows ``group_stride`` elements apart) and :func:`composite_head` (stride 0: the groups share ``x``, each adds its
@@ -315,13 +320,21 @@ def _composite(
     weights = weights.float().contiguous()
     bias_sq = torch.as_tensor(bias_sq, dtype=torch.float32, device=x.device).reshape(1)
     kernel = compiled(heads_triton.composite_kernel, x.device)
+    descriptors = composite_weight_descriptors(x.device, weight_descriptors)
+    hidden_w, gram_w = hidden_t, gram
+    if descriptors:  # [part, part] tiles of the stacked hidden W^T [num_hidden H, H] and of G
+        from triton.tools.tensor_descriptor import TensorDescriptor
+
+        hidden_w = TensorDescriptor.from_tensor(hidden_t.view(-1, width), [part, part])
+        gram_w = TensorDescriptor.from_tensor(gram, [part, part])
 
     def launch(block_rows: int, rays_per_block: int, block_rays: int, extra: dict) -> None:
         kernel[(-(-num_rays // rays_per_block), groups)](
-            x, group_bias, hidden_t, hidden_bias, gram, gram_bias, weights, sums, totals,
+            x, group_bias, hidden_w, hidden_bias, gram_w, gram_bias, weights, sums, totals,
             totals if peaks is None else peaks, bias_sq, num_rays, group_stride, width=width, part=part,
             samples=samples, num_hidden=num_hidden, rays_per_block=rays_per_block, block_rays=block_rays,
-            block_rows=block_rows, has_group_bias=has_group_bias, has_peaks=peaks is not None, **extra,
+            block_rows=block_rows, has_group_bias=has_group_bias, has_peaks=peaks is not None,
+            weight_descriptors=descriptors, **extra,
         )  # fmt: skip
 
     if groups:
@@ -375,6 +388,36 @@ spills cut from 1.9 to 0.8 kB by the layer loop)."""
 COMPOSITE_BLOCKS: tuple[tuple[int, int, int], ...] = ((128, 8, 1), (64, 4, 1))
 """(rows, warps, stages) per program of the composite kernel on CUDA, tried in order: a configuration the GPU cannot
 take (:data:`_UNFIT_CONFIGURATION`) falls back to the next."""
+
+
+COMPOSITE_WEIGHT_DESCRIPTORS = False
+"""Whether the composite kernel loads its weight tiles through tensor descriptors by default (``TensorDescriptor``:
+the tensor memory accelerator puts them in shared memory without staging them in registers). Off until a GPU times
+it: compiled offline for sm_90 it frees registers (a scratch 4-layer MLP: 180 instead of 255, no spills); its speed
+is ``benchmarks/composite_kernel_bench.py``'s to tell."""
+
+
+def composite_weight_descriptors(device: torch.device | str, asked: bool | None = None) -> bool:
+    """Whether the composite kernel on ``device`` loads its weights through tensor descriptors: ``asked``, else
+    ``VQFF_COMPOSITE_WEIGHT_LOADS`` (``descriptors`` or ``pointers``) if set, else
+    :data:`COMPOSITE_WEIGHT_DESCRIPTORS`. Triton's interpreter runs them anywhere.
+
+    Raises:
+        InputError: a bad ``VQFF_COMPOSITE_WEIGHT_LOADS``, or descriptors on a CUDA GPU older than Hopper (sm_90).
+    """
+    if asked is None:
+        text = os.environ.get("VQFF_COMPOSITE_WEIGHT_LOADS", "").strip().lower()
+        if text not in ("", "descriptors", "pointers"):
+            raise InputError(f"VQFF_COMPOSITE_WEIGHT_LOADS={text!r}: give 'descriptors' or 'pointers'")
+        asked = COMPOSITE_WEIGHT_DESCRIPTORS if not text else text == "descriptors"
+    device = torch.device(device)
+    if asked and device.type == "cuda" and torch.cuda.get_device_capability(device)[0] < 9:
+        raise InputError(
+            "the composite kernel's weight descriptors need the tensor memory accelerator of a Hopper or newer GPU "
+            f"(sm_90+); {torch.cuda.get_device_name(device)} has none: use weight_descriptors=False "
+            "(VQFF_COMPOSITE_WEIGHT_LOADS=pointers)"
+        )
+    return bool(asked)
 
 
 def _blocks_from_environment(name: str = "VQFF_COMPOSITE_BLOCKS") -> list[tuple[int, int, int]] | None:

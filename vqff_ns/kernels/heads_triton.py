@@ -58,6 +58,7 @@ def composite_kernel(
     block_rows: tl.constexpr,
     has_group_bias: tl.constexpr,
     has_peaks: tl.constexpr,
+    weight_descriptors: tl.constexpr = False,
 ):
     """Program (ray block, group): ``rays_per_block`` whole rays (``samples`` rows each) of the group's activations
     ``x`` (at ``x_ptr + group * group_stride``; 0: the groups share them), with ``has_group_bias`` the group's bias
@@ -67,7 +68,11 @@ def composite_kernel(
 
     Every activation stays in registers, as a tuple of ``width / part`` column blocks: a layer is (width / part)^2
     products of [rows, part] x [part, part] tiles, so with ``part < width`` no [width, width] matrix is held in
-    registers (at width 256, a whole one is 64 registers a thread beside the accumulator's 128)."""
+    registers (at width 256, a whole one is 64 registers a thread beside the accumulator's 128).
+
+    With ``weight_descriptors`` the hidden layers' stacked ``W^T`` [num_hidden H, H] and ``G`` [H, H] come as tensor
+    descriptors of [part, part] blocks (the launcher's ``TensorDescriptor``s): the tensor memory accelerator loads
+    their tiles straight into shared memory (Hopper and newer) instead of through registers."""
     group = tl.program_id(1).to(tl.int64)
     first_ray = tl.program_id(0).to(tl.int64) * rays_per_block
     local = tl.arange(0, block_rows)
@@ -88,20 +93,32 @@ def composite_kernel(
         h = h + (x,)
     blocks = cols[:, None] * width + cols[None, :]  # one [part, part] tile of a [width, width] matrix
     for layer in range(num_hidden):  # a loop, not unrolled: the compiler keeps fewer tiles live
-        matrix = hidden_t_ptr + layer * width * width
         out = ()
         for j in tl.static_range(parts):
-            a = tl.dot(h[0], tl.load(matrix + j * part + blocks))
-            for i in tl.static_range(1, parts):
-                a = tl.dot(h[i], tl.load(matrix + i * part * width + j * part + blocks), a)
+            for i in tl.static_range(parts):
+                row = layer * width + i * part  # the tile's first row in the stacked [num_hidden H, H]
+                if weight_descriptors:
+                    tile = hidden_t_ptr.load([row, j * part])
+                else:
+                    tile = tl.load(hidden_t_ptr + row * width + j * part + blocks)
+                if i == 0:
+                    a = tl.dot(h[0], tile)
+                else:
+                    a = tl.dot(h[i], tile, a)
             a += tl.load(hidden_bias_ptr + layer * width + j * part + cols).to(tl.float32)[None, :]
             out = out + (tl.maximum(a, 0.0).to(dtype),)
         h = out
     squared = tl.full((block_rows,), 0.0, tl.float32)
     for j in tl.static_range(parts):  # each column block of G h goes into the norms at once (is not held)
-        gh = tl.dot(h[0], tl.load(gram_ptr + j * part + blocks))
-        for i in tl.static_range(1, parts):
-            gh = tl.dot(h[i], tl.load(gram_ptr + i * part * width + j * part + blocks), gh)
+        for i in tl.static_range(parts):
+            if weight_descriptors:
+                tile = gram_ptr.load([i * part, j * part])
+            else:
+                tile = tl.load(gram_ptr + i * part * width + j * part + blocks)
+            if i == 0:
+                gh = tl.dot(h[0], tile)
+            else:
+                gh = tl.dot(h[i], tile, gh)
         gh += tl.load(gram_bias_ptr + j * part + cols).to(tl.float32)[None, :]
         squared += tl.reduce(gh * h[j].to(tl.float32), 1, _sum_combine)
     norms = tl.sqrt(tl.maximum(squared + tl.load(bias_sq_ptr), 1e-24))
