@@ -437,7 +437,8 @@ def test_composite_head_kernel_on_cuda_at_lerf_sizes():
 
 def test_a_launch_configuration_the_gpu_cannot_take_falls_back_to_the_next():
     """Triton's OutOfResources (shared memory) and PTXASError (registers) move on to the next configuration; any
-    other error, and the last configuration's, reach the caller."""
+    other error reaches the caller, and when none fits, an error naming each one's failure and the setting to change
+    (on an H200 every two-stage configuration asked more shared memory than the card has)."""
     from vqff_ns.kernels.heads import _launch_by_rays
 
     class OutOfResources(Exception):
@@ -463,8 +464,10 @@ def test_a_launch_configuration_the_gpu_cannot_take_falls_back_to_the_next():
     assert tried == [(256, 10, 16, 16), (256, 10, 16, 8), (64, 2, 16, 4)]
     with pytest.raises(ValueError, match="not a resource"):
         _launch_by_rays(launch([ValueError("not a resource")]), 24, torch.device("cuda"), configurations)
-    with pytest.raises(PTXASError):
-        _launch_by_rays(launch([PTXASError("a"), PTXASError("b")]), 24, torch.device("cuda"), configurations[1:])
+    from vqff_ns.errors import DeviceError
+
+    with pytest.raises(DeviceError, match=r"fits this GPU: 256,8,2: PTXASError: a; 64,4,2: OutOfResources: b\. "):
+        _launch_by_rays(launch([PTXASError("a"), OutOfResources("b")]), 24, torch.device("cuda"), configurations[1:])
 
 
 def test_composite_blocks_from_the_environment(monkeypatch):

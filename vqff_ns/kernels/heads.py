@@ -17,7 +17,7 @@ import torch.nn.functional as F
 from jaxtyping import Float
 from torch import Tensor
 
-from vqff_ns.errors import InputError
+from vqff_ns.errors import DeviceError, InputError
 from vqff_ns.kernels.launch import KernelBackend, compiled, launch_options, use_triton
 
 
@@ -352,10 +352,16 @@ def _launch_by_rays(
     """Launches a kernel of whole rays per program with the first launch configuration (rows, warps, stages) that
     fits the GPU (its shared memory, and registers enough for ptxas): ``launch(block_rows, rays_per_block,
     block_rays, options)``; the configurations are ``blocks``, else the environment's ``variable``, else
-    :data:`COMPOSITE_BLOCKS`."""
+    :data:`COMPOSITE_BLOCKS`.
+
+    Raises:
+        DeviceError: none of them fits (each one's failure named); any other launch error as it came.
+    """
     on_cuda = torch.device(device).type == "cuda"
     candidates = list(blocks or _blocks_from_environment(variable) or COMPOSITE_BLOCKS) if on_cuda else [(128, 0, 0)]
-    for index, (block_rows, warps, stages) in enumerate(candidates):
+    unfit: list[str] = []
+    last: Exception | None = None
+    for block_rows, warps, stages in candidates:
         block_rows = max(block_rows, 1 << (samples - 1).bit_length())
         rays_per_block = block_rows // samples
         extra = {"num_warps": warps, "num_stages": stages} if on_cuda else {}
@@ -368,9 +374,14 @@ def _launch_by_rays(
             )
             return
         except Exception as error:  # a configuration this GPU or ptxas cannot take: the next one
-            if type(error).__name__ not in _UNFIT_CONFIGURATION or index == len(candidates) - 1:
+            if type(error).__name__ not in _UNFIT_CONFIGURATION:
                 raise
-    raise AssertionError("unreachable: candidates is never empty and its last error is re-raised")
+            unfit.append(f"{block_rows},{warps},{stages}: {type(error).__name__}: {str(error).splitlines()[0][:160]}")
+            last = error
+    raise DeviceError(
+        f"no launch configuration (rows, warps, stages) of the kernel fits this GPU: {'; '.join(unfit)}. Give ones "
+        f"that do in {variable} (e.g. {variable}=64,4,1: fewer rows, one stage)"
+    ) from last
 
 
 _UNFIT_CONFIGURATION = ("OutOfResources", "PTXASError")
