@@ -21,6 +21,12 @@
 #                                              # iterations), the render profile + quality guard, the export with
 #                                              # the baseline (reference:torch) and the new default (fused:triton),
 #                                              # the lossless preset's export time, the kernel tests
+#   bash benchmarks/gpu_session.sh speed-head  # issue 25 (~9 min): the gpu kernel tests, the CLIP head's kernel bench,
+#                                              # a time-boxed run, exports (lossless, paper) and the render profile +
+#                                              # guard with both kernel arrangements. SESSION_S (deadline, 540),
+#                                              # SKIP_HEAD_BENCH=1, HEAD_EXPORT_PATHS, HEAD_PROFILE_PATHS; with
+#                                              # VQFF_COMPOSITE_WEIGHT_LOADS=descriptors the renders load the weight
+#                                              # tiles through TMA descriptors
 #
 # Each step has its own timeout so that a stage ends (and its results come back) inside the call's limit. Results
 # go to $OUT as a few files (the tool returns at most 8): JSON reports, logs and one tar of the figures.
