@@ -245,4 +245,4 @@ def test_a_runner_without_threads_computes_inline(frames):
         assert runner.pool is None
         batch = runner.run(range(4))
     assert batch.frame_names == [f.name for f in frames[:4]] and runner.source.offered == []
-    assert set(batch.timings) >= {"source", "superpixels", "local", "global"}
+    assert set(batch.timings) >= {"source", "superpixels", "split", "local", "global"}

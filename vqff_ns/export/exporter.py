@@ -378,7 +378,7 @@ def export_pipeline(
         torch.cuda.reset_peak_memory_stats(device)
 
     def on_batch(_: int, batch) -> None:
-        for key in ("superpixels", "local", "global", "write"):
+        for key in ("superpixels", "split", "local", "global", "write"):
             source.stats.add(key, batch.timings.get(key, 0.0))
 
     t = time.perf_counter()

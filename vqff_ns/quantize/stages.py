@@ -266,7 +266,8 @@ def local_stage(
     """Superpixels and local quantization of one frame; afterwards its feature maps can be freed.
 
     ``partition``: the frame's :func:`frame_partition_ahead`, or a future of it computed elsewhere (the batch runner
-    runs them on worker threads while frames render); its "superpixels" time is then the time spent waiting for it.
+    runs them on worker threads while frames render); its "superpixels" time is then the time spent waiting for it,
+    and "split" the superpixel splitting's.
     If it was computed for another feature-map size than the frame's (its ``feature_size``, what the source
     announced), the partition is recomputed here with a warning (the file is the same, only slower).
     """
@@ -299,9 +300,12 @@ def local_stage(
             )
             labels, segments = frame_partition(frame.image, size, config, guide)
             weights = None
-    # Superpixel splitting (SuperpixelConfig.split_fraction; the partition itself when off).
-    labels, segments, weights = split_partition(labels, segments, weights, frame.features, config)
     t_sp = time.perf_counter() - t
+    t = time.perf_counter()
+    # Superpixel splitting (SuperpixelConfig.split_fraction; the partition itself when off). Its end copies the labels
+    # to the host, so its time is the device's too.
+    labels, segments, weights = split_partition(labels, segments, weights, frame.features, config)
+    t_split = time.perf_counter() - t
     t = time.perf_counter()
     labels_t = torch.from_numpy(labels).to(device)
     if tuple(labels.shape) == tuple(size):
@@ -326,7 +330,7 @@ def local_stage(
         segments,
         codebooks,
         frame.camera_to_world,
-        {"superpixels": t_sp, "local": time.perf_counter() - t},
+        {"superpixels": t_sp, "split": t_split, "local": time.perf_counter() - t},
         feature_size=None if weights is None else tuple(int(v) for v in size),
         **_frame_depth(frame),
     )
@@ -402,6 +406,7 @@ def global_stage(frames: Sequence[LocalFrame], config: QuantizerConfig) -> Quant
         counts[i, : f.num_segments] = np.bincount(f.labels.reshape(-1), minlength=f.num_segments)
     timings = {
         "superpixels": sum(f.timings["superpixels"] for f in frames),
+        "split": sum(f.timings.get("split", 0.0) for f in frames),
         "local": sum(f.timings["local"] for f in frames),
         "global": 0.0,
     }
