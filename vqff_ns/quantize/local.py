@@ -250,10 +250,16 @@ def sorted_segment_sums(
         block = flat[start : start + step, rows]
         if scale is not None:
             block = block * scale
-        sums[start : start + step] = torch.segment_reduce(
-            block, "sum", lengths=lengths.expand(block.shape[0], -1).contiguous(), axis=1, unsafe=True
-        )
+        sums[start : start + step] = segment_run_sums(block, lengths)
     return sums
+
+
+def segment_run_sums(block: Float[Tensor, "M E D"], lengths: Int[Tensor, " S"]) -> Float[Tensor, "M S D"]:
+    """Per map of ``block``, the sum of each run of its entries (in segment order, ``lengths[s]`` entries for segment
+    s; empty runs give zero), each run summed in order (no atomics: the same bits every run)."""
+    return torch.segment_reduce(
+        block, "sum", lengths=lengths.expand(block.shape[0], -1).contiguous(), axis=1, unsafe=True
+    )
 
 
 def decode_local(codebook: Float[Tensor, "M S D"], labels: Int[Tensor, "H W"]) -> Float[Tensor, "M H W D"]:

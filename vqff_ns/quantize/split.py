@@ -26,6 +26,7 @@ from vqff_ns.quantize.local import (
     SuperpixelWeights,
     nearest_cells,
     normalize,
+    segment_run_sums,
     superpixel_feature_weights,
 )
 
@@ -80,7 +81,7 @@ def _sum_over_maps(blocks: Iterable[Float[Tensor, "B U"]]) -> Float[Tensor, " U"
 
 class _Segments:
     """Units' segment ids and what summing rows by them needs, set up once for all of a split's sums: on CUDA (or
-    with ``sorted_sums``) the units in segment order and the run lengths for ``torch.segment_reduce`` (no float
+    with ``sorted_sums``) the units in segment order and the run lengths for ``local.segment_run_sums`` (no float
     atomics, so the same bits every run; the sort and the lengths' device sync happen once, not once a map and sum),
     on the CPU ``index_add_``. (A dense one-hot matmul here cost the lossless export 0.25 s per 240x320 frame on an
     H200.)"""
@@ -97,8 +98,7 @@ class _Segments:
     def sum(self, rows: Float[Tensor, "B U D"]) -> Float[Tensor, "B S D"]:
         """Per segment, the sum of its rows, in each map of the block (empty segments: zero)."""
         if self.sorted:
-            lengths = self.lengths.expand(rows.shape[0], -1).contiguous()
-            return torch.segment_reduce(rows[:, self.order], "sum", lengths=lengths, axis=1, unsafe=True)
+            return segment_run_sums(rows[:, self.order], self.lengths)
         out = torch.zeros(rows.shape[0], self.count, rows.shape[2], dtype=rows.dtype, device=rows.device)
         return out.index_add_(1, self.seg, rows)
 
@@ -109,8 +109,7 @@ def superpixel_variance(
     """(variance: mean over maps of 1 - |weighted spherical mean|, pixel weight) of every superpixel from the maps'
     unit rows in blocks (:func:`_map_blocks`); ``weight`` per unit, None: each unit a pixel of weight 1."""
     seg = segments.seg
-    ones = torch.ones(seg.numel(), dtype=torch.float64, device=seg.device)
-    unit_weight = ones if weight is None else weight.double()
+    unit_weight = torch.ones(seg.numel(), dtype=torch.float64, device=seg.device) if weight is None else weight.double()
     total = torch.zeros(segments.count, dtype=torch.float64, device=seg.device).index_add_(0, seg, unit_weight)
     variance = torch.zeros(segments.count, dtype=torch.float64, device=seg.device)
     maps = 0
