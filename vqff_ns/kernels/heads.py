@@ -390,11 +390,10 @@ registers a thread than an instruction needs (e.g. 256 rows on 16 warps with who
 
 COMPOSITE_PART = 256
 """The composite kernel's column block, capped at the width: whole matrices, one tile product a layer. Smaller blocks
-hold less in registers (at width 256 and 64-column blocks ptxas finds no spills for sm_90 where whole matrices
-spill 0.8 kB a thread in the head) but Triton waits for each of their tile products (32 waits in the tail vs 2), so
-which is faster is for a GPU to tell (``benchmarks/composite_kernel_bench.py`` times both); this default keeps the
-structure session 13 measured (offline, ``benchmarks/kernel_registers.py``: the tail no longer spills, the head's
-spills cut from 1.9 to 0.8 kB by the layer loop)."""
+hold less in registers (at width 256, 64-column blocks leave ptxas no spills for sm_90 where whole matrices spill 16 B
+a thread in the head and 336 B in the tail: ``benchmarks/kernel_registers.py``) but Triton waits for each of their
+tile products (32 waits vs 2), and on an H200 that cost more than the spills (``composite_kernel_bench.py``: the head
+6.98 ms at 64 columns vs 6.21 whole)."""
 
 COMPOSITE_BLOCKS: tuple[tuple[int, int, int], ...] = ((128, 8, 1), (64, 4, 1))
 """(rows, warps, stages) per program of the composite kernel on CUDA, tried in order: a configuration the GPU cannot
@@ -404,8 +403,9 @@ take (:data:`_UNFIT_CONFIGURATION`) falls back to the next."""
 COMPOSITE_WEIGHT_DESCRIPTORS = False
 """Whether the composite kernel loads its weight tiles through tensor descriptors by default (``TensorDescriptor``:
 the tensor memory accelerator puts them in shared memory without staging them in registers). Off until a GPU times
-it: compiled offline for sm_90 it frees registers (a scratch 4-layer MLP: 180 instead of 255, no spills); its speed
-is ``benchmarks/composite_kernel_bench.py``'s to tell."""
+it: compiled offline for sm_90 it leaves no spills in any arrangement (the tail, whole matrices: 230 registers and
+none spilled, vs 255 and 336 B through pointers; ``benchmarks/kernel_registers.py``); its speed is
+``benchmarks/composite_kernel_bench.py``'s to tell."""
 
 
 def composite_weight_descriptors(device: torch.device | str, asked: bool | None = None) -> bool:
