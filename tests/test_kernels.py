@@ -214,7 +214,8 @@ def test_gram_quadratic_form_is_the_squared_norm_of_the_last_layer(width):
         assert gram_quadratic_form(x[:, :12], gram[:12, :12], bias[:12], "auto").shape == (300,)
 
 
-def test_clip_composite_with_the_triton_norms_equals_the_torch_one():
+@pytest.mark.parametrize("kernel_layers", ["all", "last"])
+def test_clip_composite_with_the_triton_norms_equals_the_torch_one(kernel_layers):
     import sys
     from pathlib import Path
 
@@ -225,8 +226,8 @@ def test_clip_composite_with_the_triton_norms_equals_the_torch_one():
     features, weights = torch.randn(13, 6, field.feature_dim), torch.rand(13, 6)
     scales = torch.tensor([0.0, 0.5, 1.5])
     with torch.no_grad():
-        expected = field.clip_composite(features, weights, scales, kernel_backend="torch")
-        got = field.clip_composite(features, weights, scales, kernel_backend="triton")
+        expected = field.clip_composite(features, weights, scales, kernel_backend="torch", kernel_layers=kernel_layers)
+        got = field.clip_composite(features, weights, scales, kernel_backend="triton", kernel_layers=kernel_layers)
     torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
 
 

@@ -175,7 +175,7 @@ class VQFFLanguageField(nn.Module):
         kernel_backend: KernelBackend = "auto",
         tolerance: float = 0.0,
         counts: CompositeCounts | None = None,
-        kernel_layers: KernelLayers = "last",
+        kernel_layers: KernelLayers = "all",
     ) -> Float[Tensor, "M R D"]:
         """LERF's CLIP render of R rays of K samples at M scales, ``normalize(sum_k w_k normalize(head(f_k, s)))``,
         by three exact rewrites (a test compares it with :meth:`clip` composited per scale):

@@ -104,10 +104,11 @@ class VQFFLerfModelConfig(NerfactoModelConfig):
     weight over its near-surface samples (at 0.005 it saved 0.5% of the head on the GPU benchmark's field and 4% on
     the CPU tiny preset's, docs/benchmarks.md). 0 (default): every sample, the exact rewrite. The reference path
     always renders every sample."""
-    feature_head_kernel_layers: Literal["all", "last"] = "last"
-    """fused path with Triton: the CLIP head's hidden layers inside the composite kernel, all (every activation of a
-    (sample, scale) row stays in registers) or the last (the others as cuBLAS matmuls that write their activations);
-    the same arithmetic (VQFFLanguageField.clip_composite)."""
+    feature_head_kernel_layers: Literal["all", "last"] = "all"
+    """fused path with Triton: the CLIP head's hidden layers inside the composite kernel, all (default: every
+    activation of a (sample, scale) row stays in registers) or the last (the others as cuBLAS matmuls that write their
+    activations); the same arithmetic (VQFFLanguageField.clip_composite). On an H200 all rendered a gpu-preset view in
+    158 ms against 179, in 9.6 GB against 12.6, both within the quality guard (docs/benchmarks.md, session 16)."""
     feature_head_rows_per_pass: int = 1 << 22
     """fused path: at most this many (sample, scale) rows go through the CLIP head at once (bounds memory: about
     1.5 kB of activations per row in float16); the scales are split into groups to stay below it."""
