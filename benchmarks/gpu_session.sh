@@ -27,6 +27,9 @@
 #                                              # SKIP_HEAD_BENCH=1, HEAD_EXPORT_PATHS, HEAD_PROFILE_PATHS; with
 #                                              # VQFF_COMPOSITE_WEIGHT_LOADS=descriptors the renders load the weight
 #                                              # tiles through TMA descriptors
+#   bash benchmarks/gpu_session.sh speed-split # issue 25 (~6 min): the split's gpu tests, benchmarks/split_bench.py
+#                                              # (torch vs the segment kernels), a time-boxed run, its exports
+#                                              # (lossless, paper) with the defaults. SESSION_S (420), SPLIT_EXPORT_PATHS
 #
 # Each step has its own timeout so that a stage ends (and its results come back) inside the call's limit. Results
 # go to $OUT as a few files (the tool returns at most 8): JSON reports, logs and one tar of the figures.
@@ -34,7 +37,7 @@ set -uo pipefail
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-bench_out}
 mkdir -p "$OUT"
-stage=${1:?usage: gpu_session.sh speed-head|lerf|lerf-export|lerf-profile|langsplat|lifting|eval|tests|lossless|grounding|finish|speed}
+stage=${1:?usage: gpu_session.sh speed-split|speed-head|lerf|lerf-export|lerf-profile|langsplat|lifting|eval|tests|lossless|grounding|finish|speed}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/machine.txt"
 lscpu | grep -m1 'Model name' | tee -a "$OUT/machine.txt"
 python3 -c "import torch; print('torch', torch.__version__)" | tee -a "$OUT/machine.txt"
@@ -127,6 +130,26 @@ speed-head)
     [ -n "$cfg" ] && timeout "$(left 200)" python3 benchmarks/lerf_render_profile.py --load-config "$cfg" \
         --paths ${HEAD_PROFILE_PATHS:-fused fused_all_layers} --skip profile --views 4 --output "$OUT/lerf_render_profile.json" \
         2>"$OUT/lerf_profile.log" | tail -14
+    (cd "$OUT" && tar cf logs.tar ./*.log && rm -f ./*.log)
+    ;;
+speed-split)
+    # Issue 25, session 16 (~6 min): the split's kernels (kernels/segments.py) - the gpu tests of the split and the
+    # kernels, the split bench (torch code vs the kernels on one gpu-preset-sized frame, side by side), then a
+    # time-boxed gpu-preset run and its exports with the defaults (lossless and paper presets).
+    deadline=$((SECONDS + ${SESSION_S:-420}))
+    left() { local t=$((deadline - SECONDS)); [ "$t" -gt "$1" ] && echo "$1" || echo $((t > 5 ? t : 5)); }
+    timeout "$(left 90)" python3 -m pytest -q -p no:cacheprovider tests/test_split.py tests/test_kernels.py -m gpu \
+        >"$OUT/kernel_tests.log" 2>&1; tail -1 "$OUT/kernel_tests.log"
+    timeout "$(left 90)" python3 benchmarks/split_bench.py --output "$OUT/split_bench.json" 2>"$OUT/split_bench.log"
+    timeout "$(left 130)" python3 benchmarks/lerf_benchmark.py --preset gpu --device cuda --skip-naive \
+        --iterations "${SPEED_ITERS:-400}" --time-budget-s "${LERF_BUDGET_S:-40}" --kernel-backend triton \
+        --scene-dir /tmp/lerf_scene --work-dir /tmp/lerf_runs --output "$OUT/lerf_train.json" \
+        2>"$OUT/lerf_train.log" | grep -E "iterations/s|held-out cosine"
+    cfg=$(find /tmp/lerf_runs/gpu -name config.yml | sort | tail -1)
+    [ -n "$cfg" ] && timeout "$(left 200)" python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 \
+        --render-frames 1 --repeats 1 --feature-render-paths ${SPLIT_EXPORT_PATHS:-fused:triton} \
+        --presets lossless paper --work-dir /tmp/export_split --output "$OUT/export_split.json" --quiet \
+        2>"$OUT/export_split.log" | tail -6
     (cd "$OUT" && tar cf logs.tar ./*.log && rm -f ./*.log)
     ;;
 lerf)

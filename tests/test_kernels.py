@@ -482,3 +482,51 @@ def test_composite_blocks_from_the_environment(monkeypatch):
         monkeypatch.setenv("VQFF_COMPOSITE_BLOCKS", bad)
         with pytest.raises(InputError, match="rows,warps,stages"):
             _blocks_from_environment()
+
+
+def _split_rows(maps: int, rows: int, dim: int, segments: int, seed: int = 3):
+    """Rows of a split's block with a long segment (past one program's tile), an empty one and non-power-of-two D."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(maps, rows, dim, generator=g)
+    seg = torch.randint(0, segments, (rows,), generator=g)
+    seg[: rows // 2] = 1  # segment 1 holds half the rows: several of the kernel's row blocks
+    seg[seg == 2] = 3  # segment 2 is empty
+    return x, seg, torch.rand(rows, generator=g)
+
+
+@pytest.mark.parametrize(("maps", "rows", "dim"), [(2, 700, 600), (3, 50, 7), (1, 1, 1)])
+def test_segment_sums_kernel_equals_index_add(maps, rows, dim):
+    from vqff_ns.kernels.segments import segment_sums
+
+    segments = 6
+    x, seg, w = _split_rows(maps, rows, dim, segments)
+    order = torch.argsort(seg, stable=True)
+    offsets = torch.cat([torch.zeros(1, dtype=torch.long), torch.bincount(seg, minlength=segments).cumsum(0)])
+    for weights in (None, w):
+        expected = torch.zeros(maps, segments, dim, dtype=torch.float64).index_add_(
+            1, seg, x.double() * (1.0 if weights is None else weights.double()[None, :, None])
+        )
+        got = segment_sums(x, order, offsets, weights)
+        assert got.dtype == torch.float32 and got.shape == (maps, segments, dim)
+        torch.testing.assert_close(got.double(), expected, rtol=1e-5, atol=1e-4)
+        if rows > 2:
+            assert torch.equal(got[:, 2], torch.zeros(maps, dim))
+    with pytest.raises(InputError, match=r"takes rows \[B, N, D\], order \[N\] and offsets \[S \+ 1\]"):
+        segment_sums(x[0], order, offsets)
+    with pytest.raises(InputError, match=r"weights must be \[N\]"):
+        segment_sums(x, order, offsets, w[:-1] if rows > 1 else w[:0])
+
+
+@pytest.mark.parametrize(("maps", "rows", "dim", "centres"), [(2, 700, 600, 9), (3, 50, 7, 1), (1, 1, 1, 1)])
+def test_gathered_dots_kernel_equals_the_gathered_product(maps, rows, dim, centres):
+    from vqff_ns.kernels.segments import gathered_dots
+
+    g = torch.Generator().manual_seed(4)
+    x, c = torch.randn(maps, rows, dim, generator=g), torch.randn(maps, centres, dim, generator=g)
+    index = torch.randint(0, centres, (rows,), generator=g)
+    expected = (x.double() * c.double()[:, index]).sum((0, 2))
+    got = gathered_dots(x, c, index)
+    assert got.dtype == torch.float32 and got.shape == (rows,)
+    torch.testing.assert_close(got.double(), expected, rtol=1e-5, atol=1e-4)
+    with pytest.raises(InputError, match=r"takes rows \[B, N, D\], centres \[B, C, D\] and index \[N\]"):
+        gathered_dots(x, c[:, :, :-1] if dim > 1 else c[:0], index)

@@ -86,19 +86,19 @@ def test_the_sorted_segment_sums_of_cuda_equal_the_cpu_index_add(monkeypatch):
     g = torch.Generator().manual_seed(0)
     rows, seg = torch.randn(3, 500, 7, generator=g), torch.randint(0, 40, (500,), generator=g)
     seg[seg == 3] = 4  # segment 3 is empty
-    by_index_add = split._Segments(seg, 41, sorted_sums=False).sum(rows)
-    by_sorted = split._Segments(seg, 41, sorted_sums=True).sum(rows)
+    by_index_add = split._Segments(seg, 41, "index_add").sum(rows)
+    by_sorted = split._Segments(seg, 41, "sorted").sum(rows)
     torch.testing.assert_close(by_sorted, by_index_add, rtol=1e-6, atol=1e-6)
     assert torch.equal(by_sorted[:, 3], torch.zeros(3, 7)) and torch.equal(by_sorted[:, 40], torch.zeros(3, 7))
     for m in range(3):  # a block's maps sum as each map alone
-        assert torch.equal(split._Segments(seg, 41, sorted_sums=True).sum(rows[m : m + 1])[0], by_sorted[m])
+        assert torch.equal(split._Segments(seg, 41, "sorted").sum(rows[m : m + 1])[0], by_sorted[m])
     with pytest.raises(ValueError, match="past the 30 segments"):
-        split._Segments(seg, 30, sorted_sums=True)
+        split._Segments(seg, 30, "sorted")
     labels = np.repeat(np.repeat(np.arange(12, dtype=np.int32).reshape(3, 4), 6, axis=0), 6, axis=1)  # 18x24
     features = {"clip": torch.randn(2, 18, 24, 8, generator=g), "dino": torch.randn(1, 18, 24, 5, generator=g)}
     expected = split_superpixels(labels, 12, features, fraction=0.5)
     original = split._Segments
-    monkeypatch.setattr(split, "_Segments", lambda s_, n: original(s_, n, sorted_sums=True))
+    monkeypatch.setattr(split, "_Segments", lambda s_, n, mode: original(s_, n, "sorted"))
     got = split_superpixels(labels, 12, features, fraction=0.5)
     assert got[1] == expected[1] > 12 and np.array_equal(got[0], expected[0])
 
@@ -126,6 +126,40 @@ def test_the_maps_taken_a_block_at_a_time_give_the_bits_of_one_map_at_a_time(mon
     (v1, s1), (v2, s2) = results
     assert torch.equal(v1[0], v2[0]) and torch.equal(v1[1], v2[1])
     assert s1[1] == s2[1] > 12 and np.array_equal(s1[0], s2[0])
+
+
+def _split_case(label_size: tuple[int, int], seed: int = 5):
+    """A 18x24 frame of two sets whose features ramp across it (so superpixels vary) and 12 block superpixels, at
+    ``label_size``."""
+    g = torch.Generator().manual_seed(seed)
+    h, w = label_size
+    labels = np.repeat(np.repeat(np.arange(12, dtype=np.int32).reshape(3, 4), h // 3, axis=0), w // 4, axis=1)
+    ramp = torch.linspace(0.0, 3.0, 24)[None, None, :, None]
+    features = {"clip": torch.randn(3, 18, 24, 8, generator=g) + ramp, "dino": torch.randn(1, 18, 24, 5, generator=g)}
+    return labels, features
+
+
+@pytest.mark.parametrize("label_size", [(18, 24), (36, 48)])
+def test_the_split_kernels_split_as_the_torch_sums(label_size):
+    """backend triton (the CUDA path: kernels.segments' sums and dots, here through Triton's interpreter) splits the
+    same superpixels the same way as the torch code (the CPU path), at the features' resolution and finer."""
+    labels, features = _split_case(label_size)
+    expected = split_superpixels(labels, 12, features, fraction=0.5, backend="torch")
+    got = split_superpixels(labels, 12, features, fraction=0.5, backend="triton")
+    assert got[1] == expected[1] > 12 and np.array_equal(got[0], expected[0])
+    with pytest.raises(InputError, match="kernel backend must be auto, triton or torch"):
+        split_superpixels(labels, 12, features, fraction=0.5, backend="cuda")
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_the_cuda_split_is_deterministic_and_splits_as_the_cpu():
+    labels, features = _split_case((36, 48))
+    cuda = {k: v.cuda() for k, v in features.items()}
+    expected = split_superpixels(labels, 12, features, fraction=0.5)
+    runs = [split_superpixels(labels, 12, cuda, fraction=0.5, backend=b) for b in ("auto", "auto", "torch")]
+    for got in runs:
+        assert got[1] == expected[1] and np.array_equal(got[0], expected[0])
 
 
 def test_off_returns_the_partition_itself():

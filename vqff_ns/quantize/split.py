@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Iterator
+from typing import Literal
 
 import numpy as np
 import torch
@@ -21,6 +22,8 @@ from jaxtyping import Float, Int
 from numpy import ndarray
 from torch import Tensor
 
+from vqff_ns.kernels.launch import KernelBackend, use_triton
+from vqff_ns.kernels.segments import gathered_dots, segment_sums
 from vqff_ns.quantize.config import QuantizerConfig
 from vqff_ns.quantize.local import (
     SuperpixelWeights,
@@ -79,28 +82,63 @@ def _sum_over_maps(blocks: Iterable[Float[Tensor, "B U"]]) -> Float[Tensor, " U"
     return total
 
 
-class _Segments:
-    """Units' segment ids and what summing rows by them needs, set up once for all of a split's sums: on CUDA (or
-    with ``sorted_sums``) the units in segment order and the run lengths for ``local.segment_run_sums`` (no float
-    atomics, so the same bits every run; the sort and the lengths' device sync happen once, not once a map and sum),
-    on the CPU ``index_add_``. (A dense one-hot matmul here cost the lossless export 0.25 s per 240x320 frame on an
-    H200.)"""
+SumMode = Literal["kernel", "sorted", "index_add"]
+"""How the split sums rows by segment: kernel (:func:`vqff_ns.kernels.segments.segment_sums`, Triton: each row read
+once), sorted (torch: the rows gathered into segment order, ``local.segment_run_sums``) or index_add (torch). The
+first two add each segment in a fixed order (the same bits every run); index_add is the CPU's (float atomics on
+CUDA)."""
 
-    def __init__(self, seg: Int[Tensor, " U"], count: int, sorted_sums: bool | None = None) -> None:
+
+def _sum_mode(backend: KernelBackend, device: torch.device) -> SumMode:
+    """The split's :data:`SumMode` for ``backend`` on ``device``: the Triton kernels where they run
+    (:func:`~vqff_ns.kernels.launch.use_triton`: auto on CUDA), else sorted sums on CUDA and index_add elsewhere (the
+    CPU path, whose bits the exports keep)."""
+    if use_triton(backend, device):
+        return "kernel"
+    return "sorted" if device.type == "cuda" else "index_add"
+
+
+class _Segments:
+    """Units' segment ids and what summing rows by them needs, set up once for all of a split's sums (``mode``, a
+    :data:`SumMode`; None: kernel on CUDA when Triton imports, else sorted on CUDA, index_add elsewhere): for kernel and
+    sorted the units in segment order and the run lengths (the sort and the lengths' device sync happen once, not once
+    a map and sum). (A dense one-hot matmul here cost the lossless export 0.25 s per 240x320 frame on an H200; the
+    sorted sums' gathered copies 0.088 s of split, with the Lloyd steps' gathers.)"""
+
+    def __init__(self, seg: Int[Tensor, " U"], count: int, mode: SumMode | None = None) -> None:
         self.seg, self.count = seg, int(count)
-        self.sorted = seg.device.type == "cuda" if sorted_sums is None else bool(sorted_sums)
-        if self.sorted:
+        self.mode = _sum_mode("auto", seg.device) if mode is None else mode
+        if self.mode not in ("kernel", "sorted", "index_add"):
+            raise ValueError(f"mode must be kernel, sorted or index_add, got {self.mode!r}")
+        if self.mode != "index_add":
             self.order = torch.argsort(seg, stable=True)
             self.lengths = torch.bincount(seg, minlength=self.count)
             if self.lengths.numel() != self.count:
                 raise ValueError(f"segment ids reach {self.lengths.numel() - 1}, past the {self.count} segments")
+            self.offsets = torch.cat([self.lengths.new_zeros(1), torch.cumsum(self.lengths, 0)])
 
-    def sum(self, rows: Float[Tensor, "B U D"]) -> Float[Tensor, "B S D"]:
-        """Per segment, the sum of its rows, in each map of the block (empty segments: zero)."""
-        if self.sorted:
+    def sum(self, rows: Float[Tensor, "B U D"], weight: Float[Tensor, " U"] | None = None) -> Float[Tensor, "B S D"]:
+        """Per segment, the sum of its rows (times ``weight``), in each map of the block (empty segments: zero)."""
+        if self.mode == "kernel":
+            return segment_sums(rows, self.order, self.offsets, weight)
+        if weight is not None:
+            rows = rows * weight[None, :, None]
+        if self.mode == "sorted":
             return segment_run_sums(rows[:, self.order], self.lengths)
         out = torch.zeros(rows.shape[0], self.count, rows.shape[2], dtype=rows.dtype, device=rows.device)
         return out.index_add_(1, self.seg, rows)
+
+
+def _dots(rows: list[Tensor], centres: list[Tensor], index: Int[Tensor, " U"], kernel: bool) -> Float[Tensor, " U"]:
+    """Each unit's dot product with its row ``index`` of ``centres``, over all maps (blocks like ``rows``): by
+    :func:`vqff_ns.kernels.segments.gathered_dots` (``kernel``), else with the centres gathered, map by map in order."""
+    if not kernel:
+        return _sum_over_maps((r * c[:, index]).sum(2) for r, c in zip(rows, centres, strict=True))
+    total = None
+    for r, c in zip(rows, centres, strict=True):
+        block = gathered_dots(r, c, index)
+        total = block if total is None else total + block
+    return total
 
 
 def superpixel_variance(
@@ -114,7 +152,7 @@ def superpixel_variance(
     variance = torch.zeros(segments.count, dtype=torch.float64, device=seg.device)
     maps = 0
     for rows in blocks:
-        norms = segments.sum(rows if weight is None else rows * weight[None, :, None]).norm(dim=2).double()
+        norms = segments.sum(rows, weight).norm(dim=2).double()
         for norm in norms:  # map by map, as the mean is defined
             variance += 1.0 - norm / total.clamp_min(1e-12)
         maps += norms.shape[0]
@@ -137,6 +175,7 @@ def split_superpixels(
     features: dict[str, Float[Tensor, "M h w D"]],
     fraction: float,
     min_variance: float = 0.0,
+    backend: KernelBackend = "auto",
 ) -> tuple[Int[ndarray, "H W"], int]:
     """Splits the highest-distortion superpixels of one frame in two along their features (see the module docstring).
 
@@ -147,6 +186,8 @@ def split_superpixels(
             split runs there).
         fraction: at most ceil(fraction * S) superpixels are split (0: none).
         min_variance: only superpixels whose variance exceeds this are split.
+        backend: the sums and dot products by the Triton kernels of :mod:`vqff_ns.kernels.segments` (auto: on CUDA;
+            triton: on CPU tensors too, through Triton's interpreter) or torch (the reference; the CPU path).
 
     Returns:
         (labels int32 with values in [0, S'), S'): a split superpixel keeps its label for one half and gives the
@@ -160,7 +201,8 @@ def split_superpixels(
     labels = np.asarray(labels)
     device = first.device
     seg, pix, weight, pixel_unit = _units(labels, segments, size, device)
-    by_segment = _Segments(seg, segments)
+    mode = _sum_mode(backend, device)
+    by_segment = _Segments(seg, segments, mode)
     variance, total = superpixel_variance(_map_blocks(features, pix), by_segment, None if pix is None else weight)
     units_per_segment = torch.bincount(seg, minlength=segments)
     distortion = total * variance
@@ -177,16 +219,14 @@ def split_superpixels(
     useg, uw = rank[seg[selected]], weight[selected]
     upix = chosen_units if pix is None else pix[selected]
     n = chosen.numel()
-    by_half = _Segments(useg, n)
+    by_half = _Segments(useg, n, mode)
     rows = list(_map_blocks(features, upix))  # [B, U, D] blocks: the chosen superpixels' units only
 
     def centroids(mask: Tensor) -> list[Tensor]:
-        w = (uw * mask)[None, :, None]
-        return [normalize(by_half.sum(r * w)) for r in rows]
+        return [normalize(by_half.sum(r, uw * mask)) for r in rows]
 
     def dots(centres: list[Tensor], index: Tensor) -> Tensor:
-        """Each unit's dot product with its row ``index`` of ``centres`` (blocks like ``rows``), over all maps."""
-        return _sum_over_maps((r * c[:, index]).sum(2) for r, c in zip(rows, centres, strict=True))
+        return _dots(rows, centres, index, mode == "kernel")
 
     # Seeds: the unit farthest from the superpixel's mean, then the unit farthest from that one.
     a = _segment_argmin(dots(centroids(torch.ones_like(uw)), useg), useg, n)
