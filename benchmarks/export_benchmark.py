@@ -195,11 +195,12 @@ def bench_run(
     render_path: str | None = None,
     preset: str = "paper",
     overlap: bool = True,
+    workers: int | None = None,
 ) -> dict:
     """Export and query figures of one run; ``on_export(report)`` gets the export's figures before the (slower)
     query comparison runs, so that they survive a comparison that runs out of time. ``render_path`` sets
     vqff-lerf's ``feature_render_path`` (None: the run's); ``preset`` is the quantizer preset (``--preset``);
-    ``overlap``: ``ExportConfig.overlap_superpixels``."""
+    ``overlap``: ``ExportConfig.overlap_superpixels``; ``workers``: ``ExportConfig.superpixel_workers``."""
     from vqff_ns.export.exporter import ExportConfig, FieldFrameSource, export_pipeline
     from vqff_ns.quantize.shards import VQFFWriter
     from vqff_ns.quantize.stages import QUANTIZER_PRESETS
@@ -214,7 +215,7 @@ def bench_run(
     suffix = ("" if render_path is None else f"_{render_path.replace(':', '_')}") + (
         "" if preset == "paper" else f"_{preset}"
     )
-    suffix += "" if overlap else "_no_overlap"
+    suffix += ("" if overlap else "_no_overlap") + ("" if workers is None else f"_{workers}_workers")
     output = Path(args.work_dir) / f"{load_config.parent.parent.name}_{load_config.parent.name}{suffix}.vqff"
     output.parent.mkdir(parents=True, exist_ok=True)
     output.unlink(missing_ok=True)
@@ -229,6 +230,7 @@ def bench_run(
         downscale=args.downscale,
         quantizer=quantizer,
         overlap_superpixels=overlap,
+        superpixel_workers=workers,
     )
     with timed_calls(VQFFWriter, "finalize") as assemble_s:  # the file's assembly from the shards, after the batches
         vqff, stats = export_pipeline(pipeline, config, progress=not args.quiet)
@@ -249,6 +251,7 @@ def bench_run(
         "preset": preset,
         "superpixel_image": config.superpixel_image,
         "overlap_superpixels": overlap,
+        "superpixel_workers": workers,
         "export_s_per_frame": stats.total_s / frames,
         "stage_s_per_frame": {k: v / frames for k, v in stats.stages.items()},
         "assemble_s_per_frame": sum(assemble_s) / frames,
@@ -323,10 +326,11 @@ def bench_run(
 
 
 def run_label(r: dict) -> str:
-    """The method, with the render path, preset and overlap setting where a benchmark varies them."""
+    """The method, with the render path, preset, overlap and superpixel workers where a benchmark varies them."""
     extra = [r["feature_render_path"]] if r.get("feature_render_path") else []
     extra += [r["preset"]] if r.get("preset", "paper") != "paper" else []
     extra += ["no superpixel overlap"] if r.get("overlap_superpixels") is False else []
+    extra += [f"{r['superpixel_workers']} superpixel workers"] if r.get("superpixel_workers") else []
     return r["method"] + (f" ({', '.join(extra)})" if extra else "")
 
 
@@ -395,6 +399,13 @@ def main() -> None:
         help="ExportConfig.overlap_superpixels, one export each (issue 19: a one-pass render's superpixels while the "
         "next frame renders, vs inline)",
     )
+    parser.add_argument(
+        "--superpixel-workers",
+        nargs="+",
+        type=int,
+        default=[0],
+        help="ExportConfig.superpixel_workers, one export each (0: the default, the process's cores up to 16)",
+    )
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args()
     device = torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu"
@@ -409,11 +420,19 @@ def main() -> None:
     comparisons: list[dict] = []
     for c in args.load_config:
         runs = []
-        settings = itertools.product(args.feature_render_paths or [None], args.presets, args.overlap_superpixels)
-        for render_path, preset, overlap in settings:
+        settings = itertools.product(
+            args.feature_render_paths or [None], args.presets, args.overlap_superpixels, args.superpixel_workers
+        )
+        for render_path, preset, overlap, workers in settings:
             runs.append(
                 bench_run(
-                    Path(c), args, on_export=write, render_path=render_path, preset=preset, overlap=overlap == "on"
+                    Path(c),
+                    args,
+                    on_export=write,
+                    render_path=render_path,
+                    preset=preset,
+                    overlap=overlap == "on",
+                    workers=workers or None,
                 )
             )
             reports.append(runs[-1])

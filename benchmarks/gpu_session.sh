@@ -30,6 +30,8 @@
 #   bash benchmarks/gpu_session.sh speed-split # issue 25 (~6 min): the split's gpu tests, benchmarks/split_bench.py
 #                                              # (torch vs the segment kernels), a time-boxed run, its exports
 #                                              # (lossless, paper) with the defaults. SESSION_S (420), SPLIT_EXPORT_PATHS
+#   bash benchmarks/gpu_session.sh speed-export # issue 25 (~5 min): a time-boxed run, the lossless export with 16
+#                                              # and 4 superpixel threads, both presets with expandable segments
 #
 # Each step has its own timeout so that a stage ends (and its results come back) inside the call's limit. Results
 # go to $OUT as a few files (the tool returns at most 8): JSON reports, logs and one tar of the figures.
@@ -37,7 +39,7 @@ set -uo pipefail
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-bench_out}
 mkdir -p "$OUT"
-stage=${1:?usage: gpu_session.sh speed-split|speed-head|lerf|lerf-export|lerf-profile|langsplat|lifting|eval|tests|lossless|grounding|finish|speed}
+stage=${1:?usage: gpu_session.sh speed-export|speed-split|speed-head|lerf|lerf-export|lerf-profile|langsplat|lifting|eval|tests|lossless|grounding|finish|speed}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/machine.txt"
 lscpu | grep -m1 'Model name' | tee -a "$OUT/machine.txt"
 python3 -c "import torch; print('torch', torch.__version__)" | tee -a "$OUT/machine.txt"
@@ -150,6 +152,26 @@ speed-split)
         --render-frames 1 --repeats 1 --feature-render-paths ${SPLIT_EXPORT_PATHS:-fused:triton} \
         --presets lossless paper --work-dir /tmp/export_split --output "$OUT/export_split.json" --quiet \
         2>"$OUT/export_split.log" | tail -6
+    (cd "$OUT" && tar cf logs.tar ./*.log && rm -f ./*.log)
+    ;;
+speed-export)
+    # Issue 25, session 16 (~5 min): where the export's render loses time against the render alone (0.177 s/frame
+    # in the lossless export, 0.158 s/view profiled): a time-boxed run, the lossless export with the default
+    # superpixel threads and with 4, then both presets with the caching allocator's expandable segments.
+    deadline=$((SECONDS + ${SESSION_S:-400}))
+    left() { local t=$((deadline - SECONDS)); [ "$t" -gt "$1" ] && echo "$1" || echo $((t > 5 ? t : 5)); }
+    timeout "$(left 130)" python3 benchmarks/lerf_benchmark.py --preset gpu --device cuda --skip-naive \
+        --iterations "${SPEED_ITERS:-400}" --time-budget-s "${LERF_BUDGET_S:-40}" --kernel-backend triton \
+        --scene-dir /tmp/lerf_scene --work-dir /tmp/lerf_runs --output "$OUT/lerf_train.json" \
+        2>"$OUT/lerf_train.log" | grep -E "iterations/s|held-out cosine"
+    cfg=$(find /tmp/lerf_runs/gpu -name config.yml | sort | tail -1)
+    [ -n "$cfg" ] && timeout "$(left 150)" python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 \
+        --render-frames 1 --repeats 1 --presets lossless --superpixel-workers 0 4 --work-dir /tmp/export_workers \
+        --output "$OUT/export_workers.json" --quiet 2>"$OUT/export_workers.log" | head -6
+    [ -n "$cfg" ] && PYTORCH_CUDA_ALLOC_CONF=expandable_segments:True timeout "$(left 150)" python3 \
+        benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 --render-frames 1 --repeats 1 \
+        --presets lossless paper --work-dir /tmp/export_expandable --output "$OUT/export_expandable.json" --quiet \
+        2>"$OUT/export_expandable.log" | head -6
     (cd "$OUT" && tar cf logs.tar ./*.log && rm -f ./*.log)
     ;;
 lerf)
