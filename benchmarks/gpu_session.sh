@@ -32,6 +32,7 @@
 #                                              # (lossless, paper) with the defaults. SESSION_S (420), SPLIT_EXPORT_PATHS
 #   bash benchmarks/gpu_session.sh speed-export # issue 25 (~5 min): a time-boxed run, the lossless export with 16
 #                                              # and 4 superpixel threads, both presets with expandable segments
+#                                              # (SESSION_S, 400; EXPANDABLE_PRESETS)
 #
 # Each step has its own timeout so that a stage ends (and its results come back) inside the call's limit. Results
 # go to $OUT as a few files (the tool returns at most 8): JSON reports, logs and one tar of the figures.
@@ -170,7 +171,8 @@ speed-export)
         --output "$OUT/export_workers.json" --quiet 2>"$OUT/export_workers.log" | head -6
     [ -n "$cfg" ] && PYTORCH_CUDA_ALLOC_CONF=expandable_segments:True timeout "$(left 150)" python3 \
         benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 --render-frames 1 --repeats 1 \
-        --presets lossless paper --work-dir /tmp/export_expandable --output "$OUT/export_expandable.json" --quiet \
+        --presets ${EXPANDABLE_PRESETS:-lossless paper} --work-dir /tmp/export_expandable \
+        --output "$OUT/export_expandable.json" --quiet \
         2>"$OUT/export_expandable.log" | head -6
     (cd "$OUT" && tar cf logs.tar ./*.log && rm -f ./*.log)
     ;;
