@@ -45,6 +45,10 @@ LOCAL_IMPORTS_ALLOWED: dict[tuple[str, str], str] = {
         "vqff_ns.kernels",
     ): "the Triton kernel bodies import triton: only where a kernel runs",
     ("vqff_ns/kernels/heads.py", "vqff_ns.kernels"): "the Triton kernel bodies import triton: only where a kernel runs",
+    (
+        "vqff_ns/kernels/segments.py",
+        "vqff_ns.kernels",
+    ): "the Triton kernel bodies import triton: only where a kernel runs",
     ("vqff_ns/models/splats.py", "vqff_ns.render.rasterize"): "gsplat behind it: the entry points stay cheap",
     ("vqff_ns/quantize/superpixels.py", "vqff_ns.quantize.local"): "SLIC runs on numpy: torch only for the guide",
     ("vqff_ns/viewer/relevancy.py", "vqff_ns.encoders"): "open_clip, only when a prompt is typed in the viewer",
