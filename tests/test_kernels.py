@@ -496,7 +496,7 @@ def _split_rows(maps: int, rows: int, dim: int, segments: int, seed: int = 3):
 
 @pytest.mark.parametrize(("maps", "rows", "dim"), [(2, 700, 600), (3, 50, 7), (1, 1, 1)])
 def test_segment_sums_kernel_equals_index_add(maps, rows, dim):
-    from vqff_ns.kernels.segments import segment_sums
+    from vqff_ns.kernels.segments import segment_sums, segment_sums_reference
 
     segments = 6
     x, seg, w = _split_rows(maps, rows, dim, segments)
@@ -506,11 +506,11 @@ def test_segment_sums_kernel_equals_index_add(maps, rows, dim):
         expected = torch.zeros(maps, segments, dim, dtype=torch.float64).index_add_(
             1, seg, x.double() * (1.0 if weights is None else weights.double()[None, :, None])
         )
-        got = segment_sums(x, order, offsets, weights)
-        assert got.dtype == torch.float32 and got.shape == (maps, segments, dim)
-        torch.testing.assert_close(got.double(), expected, rtol=1e-5, atol=1e-4)
-        if rows > 2:
-            assert torch.equal(got[:, 2], torch.zeros(maps, dim))
+        for got in (segment_sums(x, order, offsets, weights), segment_sums_reference(x, seg, segments, weights)):
+            assert got.dtype == torch.float32 and got.shape == (maps, segments, dim)
+            torch.testing.assert_close(got.double(), expected, rtol=1e-5, atol=1e-4)
+            if rows > 2:
+                assert torch.equal(got[:, 2], torch.zeros(maps, dim))
     with pytest.raises(InputError, match=r"takes rows \[B, N, D\], order \[N\] and offsets \[S \+ 1\]"):
         segment_sums(x[0], order, offsets)
     with pytest.raises(InputError, match=r"weights must be \[N\]"):
@@ -519,14 +519,18 @@ def test_segment_sums_kernel_equals_index_add(maps, rows, dim):
 
 @pytest.mark.parametrize(("maps", "rows", "dim", "centres"), [(2, 700, 600, 9), (3, 50, 7, 1), (1, 1, 1, 1)])
 def test_gathered_dots_kernel_equals_the_gathered_product(maps, rows, dim, centres):
-    from vqff_ns.kernels.segments import gathered_dots
+    from vqff_ns.kernels.segments import gathered_dots, gathered_dots_reference
 
     g = torch.Generator().manual_seed(4)
     x, c = torch.randn(maps, rows, dim, generator=g), torch.randn(maps, centres, dim, generator=g)
     index = torch.randint(0, centres, (rows,), generator=g)
     expected = (x.double() * c.double()[:, index]).sum((0, 2))
-    got = gathered_dots(x, c, index)
-    assert got.dtype == torch.float32 and got.shape == (rows,)
-    torch.testing.assert_close(got.double(), expected, rtol=1e-5, atol=1e-4)
+    blocks = [x[:1], x[1:]] if maps > 1 else [x]  # the maps in blocks, as the split holds them
+    centre_blocks = [c[:1], c[1:]] if maps > 1 else [c]
+    for got in (gathered_dots(blocks, centre_blocks, index), gathered_dots_reference(blocks, centre_blocks, index)):
+        assert got.dtype == torch.float32 and got.shape == (rows,)
+        torch.testing.assert_close(got.double(), expected, rtol=1e-5, atol=1e-4)
     with pytest.raises(InputError, match=r"takes rows \[B, N, D\], centres \[B, C, D\] and index \[N\]"):
-        gathered_dots(x, c[:, :, :-1] if dim > 1 else c[:0], index)
+        gathered_dots([x], [c[:, :, :-1] if dim > 1 else c[:0]], index)
+    with pytest.raises(InputError, match="as many blocks of centres as of rows, got 0 and 1"):
+        gathered_dots([x], [], index)

@@ -1,15 +1,15 @@
-"""Per-segment sums and per-row gathered dot products over blocks of maps: the superpixel split's two ops on CUDA
-(:mod:`vqff_ns.quantize.split`, whose torch code is their reference and the CPU path).
+"""Per-segment sums and per-row gathered dot products over blocks of maps: the superpixel split's two ops
+(:mod:`vqff_ns.quantize.split`), Triton kernels and the torch references beside them (the CPU path).
 
-A block is ``rows`` [B, N, D]: B maps of the same N rows (a frame's feature pixels, or the units of its chosen
-superpixels). :func:`segment_sums` gives, per map, each segment's (weighted) sum of rows; :func:`gathered_dots` each
-row's dot product with its centre ``centres[:, index[n]]``, summed over the B maps. The torch code writes the
-gathered and weighted rows out (a [B, N, D] tensor each: the split's cost on a GPU was those passes over memory,
-0.088 s of a 240x320 frame's 0.345 s on an H200); the kernels read each row once. Both are deterministic (no
-atomics); the kernels add in their own order, so their results differ from torch's in the last bits.
+A block is ``rows`` [B, N, D]: B maps of the same N rows. The references write the weighted and gathered rows out (a
+[B, N, D] tensor each); the kernels read each row once and use no atomics (the same bits every run; the sums'
+``index_add_`` reference has float atomics on CUDA, where the split takes sorted sums without Triton). The kernels
+add in their own order, so their results differ from the references' in the last bits.
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import torch
 from jaxtyping import Float, Int
@@ -63,11 +63,49 @@ def segment_sums(
     return out
 
 
+def segment_sums_reference(
+    rows: Float[Tensor, "B N D"], segment: Int[Tensor, " N"], count: int, weights: Float[Tensor, " N"] | None = None
+) -> Float[Tensor, "B S D"]:
+    """:func:`segment_sums` in torch by ``index_add_`` over each row's ``segment`` id (in [0, count)): the weighted
+    rows written out, then added in row order (on CUDA by float atomics: not the same bits every run)."""
+    if weights is not None:
+        rows = rows * weights[None, :, None]
+    out = torch.zeros(rows.shape[0], count, rows.shape[2], dtype=rows.dtype, device=rows.device)
+    return out.index_add_(1, segment, rows)
+
+
+def gathered_dots_reference(
+    rows: Sequence[Float[Tensor, "B N D"]], centres: Sequence[Float[Tensor, "B C D"]], index: Int[Tensor, " N"]
+) -> Float[Tensor, " N"]:
+    """:func:`gathered_dots` in torch: each block's centres gathered and multiplied out, the maps' dot products added
+    map by map in order."""
+    total = None
+    for r, c in zip(rows, centres, strict=True):
+        for row in (r * c[:, index]).sum(2):
+            total = row if total is None else total + row
+    return total
+
+
 def gathered_dots(
+    rows: Sequence[Float[Tensor, "B N D"]], centres: Sequence[Float[Tensor, "B C D"]], index: Int[Tensor, " N"]
+) -> Float[Tensor, " N"]:
+    """``sum_b rows[b, n] . centres[b, index[n]]`` for every row n over every map of the blocks ``rows`` (a block of
+    ``centres`` each), float32, by the Triton kernel (one launch a block; the gathered centres never go to memory;
+    on CPU tensors through Triton's interpreter)."""
+    if len(rows) != len(centres) or not rows:
+        raise InputError(
+            f"gathered_dots takes as many blocks of centres as of rows, got {len(centres)} and {len(rows)}"
+        )
+    total = None
+    for r, c in zip(rows, centres, strict=True):
+        block = _gathered_dots_block(r, c, index)
+        total = block if total is None else total + block
+    return total
+
+
+def _gathered_dots_block(
     rows: Float[Tensor, "B N D"], centres: Float[Tensor, "B C D"], index: Int[Tensor, " N"]
 ) -> Float[Tensor, " N"]:
-    """``sum_b rows[b, n] . centres[b, index[n]]`` for every row n, float32, by the Triton kernel (the gathered
-    centres never go to memory; on CPU tensors through Triton's interpreter)."""
     if rows.ndim != 3 or centres.ndim != 3 or centres.shape[::2] != rows.shape[::2] or index.shape != rows.shape[1:2]:
         raise InputError(
             f"gathered_dots takes rows [B, N, D], centres [B, C, D] and index [N], got {list(rows.shape)}, "

@@ -23,7 +23,7 @@ from numpy import ndarray
 from torch import Tensor
 
 from vqff_ns.kernels.launch import KernelBackend, use_triton
-from vqff_ns.kernels.segments import gathered_dots, segment_sums
+from vqff_ns.kernels.segments import gathered_dots, gathered_dots_reference, segment_sums, segment_sums_reference
 from vqff_ns.quantize.config import QuantizerConfig
 from vqff_ns.quantize.local import (
     SuperpixelWeights,
@@ -73,15 +73,6 @@ def _map_blocks(features: dict[str, Float[Tensor, "M h w D"]], units: Tensor | N
             yield normalize((block if units is None else block[:, units]).float())
 
 
-def _sum_over_maps(blocks: Iterable[Float[Tensor, "B U"]]) -> Float[Tensor, " U"]:
-    """Per-map values added map by map, in order (the bits of adding one map's at a time)."""
-    total = None
-    for block in blocks:
-        for row in block:
-            total = row if total is None else total + row
-    return total
-
-
 SumMode = Literal["kernel", "sorted", "index_add"]
 """How the split sums rows by segment: kernel (:func:`vqff_ns.kernels.segments.segment_sums`, Triton: each row read
 once), sorted (torch: the rows gathered into segment order, ``local.segment_run_sums``) or index_add (torch). The
@@ -102,8 +93,7 @@ class _Segments:
     """Units' segment ids and what summing rows by them needs, set up once for all of a split's sums (``mode``, a
     :data:`SumMode`; None: kernel on CUDA when Triton imports, else sorted on CUDA, index_add elsewhere): for kernel and
     sorted the units in segment order and the run lengths (the sort and the lengths' device sync happen once, not once
-    a map and sum). (A dense one-hot matmul here cost the lossless export 0.25 s per 240x320 frame on an H200; the
-    sorted sums' gathered copies 0.088 s of split, with the Lloyd steps' gathers.)"""
+    a map and sum)."""
 
     def __init__(self, seg: Int[Tensor, " U"], count: int, mode: SumMode | None = None) -> None:
         self.seg, self.count = seg, int(count)
@@ -121,24 +111,11 @@ class _Segments:
         """Per segment, the sum of its rows (times ``weight``), in each map of the block (empty segments: zero)."""
         if self.mode == "kernel":
             return segment_sums(rows, self.order, self.offsets, weight)
+        if self.mode == "index_add":
+            return segment_sums_reference(rows, self.seg, self.count, weight)
         if weight is not None:
             rows = rows * weight[None, :, None]
-        if self.mode == "sorted":
-            return segment_run_sums(rows[:, self.order], self.lengths)
-        out = torch.zeros(rows.shape[0], self.count, rows.shape[2], dtype=rows.dtype, device=rows.device)
-        return out.index_add_(1, self.seg, rows)
-
-
-def _dots(rows: list[Tensor], centres: list[Tensor], index: Int[Tensor, " U"], kernel: bool) -> Float[Tensor, " U"]:
-    """Each unit's dot product with its row ``index`` of ``centres``, over all maps (blocks like ``rows``): by
-    :func:`vqff_ns.kernels.segments.gathered_dots` (``kernel``), else with the centres gathered, map by map in order."""
-    if not kernel:
-        return _sum_over_maps((r * c[:, index]).sum(2) for r, c in zip(rows, centres, strict=True))
-    total = None
-    for r, c in zip(rows, centres, strict=True):
-        block = gathered_dots(r, c, index)
-        total = block if total is None else total + block
-    return total
+        return segment_run_sums(rows[:, self.order], self.lengths)
 
 
 def superpixel_variance(
@@ -226,7 +203,8 @@ def split_superpixels(
         return [normalize(by_half.sum(r, uw * mask)) for r in rows]
 
     def dots(centres: list[Tensor], index: Tensor) -> Tensor:
-        return _dots(rows, centres, index, mode == "kernel")
+        """Each unit's dot product with its row ``index`` of ``centres`` (blocks like ``rows``), over all maps."""
+        return (gathered_dots if mode == "kernel" else gathered_dots_reference)(rows, centres, index)
 
     # Seeds: the unit farthest from the superpixel's mean, then the unit farthest from that one.
     a = _segment_argmin(dots(centroids(torch.ones_like(uw)), useg), useg, n)
