@@ -57,6 +57,18 @@ langsplat_train_export() {
         --work-dir /tmp/export_langsplat --output "$OUT/export_langsplat_gpu.json" --quiet 2>"$OUT/export_langsplat.log"
     tail -5 "$OUT/export_langsplat.log"
 }
+# The speed-* stages take each step's timeout off one deadline so that the results come back inside the call:
+# start_deadline SECONDS, then `timeout "$(left MAX)"` (MAX or what is left, at least 5).
+start_deadline() { deadline=$((SECONDS + $1)); }
+left() { local t=$((deadline - SECONDS)); [ "$t" -gt "$1" ] && echo "$1" || echo $((t > 5 ? t : 5)); }
+# A time-boxed gpu-preset vqff-lerf run with the Triton grids (SPEED_ITERS, LERF_BUDGET_S); sets cfg to its config.
+timeboxed_lerf_run() {
+    timeout "$(left 130)" python3 benchmarks/lerf_benchmark.py --preset gpu --device cuda --skip-naive \
+        --iterations "${SPEED_ITERS:-400}" --time-budget-s "${LERF_BUDGET_S:-40}" --kernel-backend triton \
+        --scene-dir /tmp/lerf_scene --work-dir /tmp/lerf_runs --output "$OUT/lerf_train.json" \
+        2>"$OUT/lerf_train.log" | grep -E "iterations/s|held-out cosine"
+    cfg=$(find /tmp/lerf_runs/gpu -name config.yml | sort | tail -1)
+}
 run_lifting() {
     timeout "$1" python3 benchmarks/lifting_benchmark.py --preset gpu --device cuda --quiet \
         --output-dir /tmp/lifting 2>"$OUT/lifting.log" | tail -20
@@ -111,21 +123,15 @@ speed)
 speed-head)
     # Issue 25, session 14 (~9 min): the composite-head kernel's column blocks timed against the layered route, a
     # time-boxed gpu-preset run, its exports (lossless and paper presets) with the head's hidden layers in the
-    # kernel ('all') and with cuBLAS ('last'), then the render profile and quality guard of both. Each step's
-    # timeout comes off one deadline so that the results come back inside the call.
-    deadline=$((SECONDS + ${SESSION_S:-540}))
-    left() { local t=$((deadline - SECONDS)); [ "$t" -gt "$1" ] && echo "$1" || echo $((t > 5 ? t : 5)); }
+    # kernel ('all') and with cuBLAS ('last'), then the render profile and quality guard of both.
+    start_deadline "${SESSION_S:-540}"
     if [ -z "${SKIP_HEAD_BENCH:-}" ]; then  # set it to go straight to the run, the exports and the guard
         timeout "$(left 60)" python3 -m pytest -q -p no:cacheprovider tests/test_kernels.py -m gpu -k composite \
             >"$OUT/kernel_tests.log" 2>&1; tail -1 "$OUT/kernel_tests.log"
         timeout "$(left 110)" python3 benchmarks/composite_kernel_bench.py --head-only \
             --output "$OUT/composite_kernel_bench.json" 2>"$OUT/composite_bench.log" | cut -c1-220
     fi
-    timeout "$(left 130)" python3 benchmarks/lerf_benchmark.py --preset gpu --device cuda --skip-naive \
-        --iterations "${SPEED_ITERS:-400}" --time-budget-s "${LERF_BUDGET_S:-40}" --kernel-backend triton \
-        --scene-dir /tmp/lerf_scene --work-dir /tmp/lerf_runs --output "$OUT/lerf_train.json" \
-        2>"$OUT/lerf_train.log" | grep -E "iterations/s|held-out cosine"
-    cfg=$(find /tmp/lerf_runs/gpu -name config.yml | sort | tail -1)
+    timeboxed_lerf_run
     [ -n "$cfg" ] && timeout "$(left 230)" python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 \
         --render-frames 1 --repeats 1 --feature-render-paths ${HEAD_EXPORT_PATHS:-fused:triton:0:all fused:triton} \
         --presets lossless paper --work-dir /tmp/export_head --output "$OUT/export_head.json" --quiet \
@@ -139,16 +145,11 @@ speed-split)
     # Issue 25, session 16 (~6 min): the split's kernels (kernels/segments.py) - the gpu tests of the split and the
     # kernels, the split bench (torch code vs the kernels on one gpu-preset-sized frame, side by side), then a
     # time-boxed gpu-preset run and its exports with the defaults (lossless and paper presets).
-    deadline=$((SECONDS + ${SESSION_S:-420}))
-    left() { local t=$((deadline - SECONDS)); [ "$t" -gt "$1" ] && echo "$1" || echo $((t > 5 ? t : 5)); }
+    start_deadline "${SESSION_S:-420}"
     timeout "$(left 90)" python3 -m pytest -q -p no:cacheprovider tests/test_split.py tests/test_kernels.py -m gpu \
         >"$OUT/kernel_tests.log" 2>&1; tail -1 "$OUT/kernel_tests.log"
     timeout "$(left 90)" python3 benchmarks/split_bench.py --output "$OUT/split_bench.json" 2>"$OUT/split_bench.log"
-    timeout "$(left 130)" python3 benchmarks/lerf_benchmark.py --preset gpu --device cuda --skip-naive \
-        --iterations "${SPEED_ITERS:-400}" --time-budget-s "${LERF_BUDGET_S:-40}" --kernel-backend triton \
-        --scene-dir /tmp/lerf_scene --work-dir /tmp/lerf_runs --output "$OUT/lerf_train.json" \
-        2>"$OUT/lerf_train.log" | grep -E "iterations/s|held-out cosine"
-    cfg=$(find /tmp/lerf_runs/gpu -name config.yml | sort | tail -1)
+    timeboxed_lerf_run
     [ -n "$cfg" ] && timeout "$(left 200)" python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 \
         --render-frames 1 --repeats 1 --feature-render-paths ${SPLIT_EXPORT_PATHS:-fused:triton} \
         --presets lossless paper --work-dir /tmp/export_split --output "$OUT/export_split.json" --quiet \
@@ -159,13 +160,8 @@ speed-export)
     # Issue 25, session 16 (~5 min): where the export's render loses time against the render alone (0.177 s/frame
     # in the lossless export, 0.158 s/view profiled): a time-boxed run, the lossless export with the default
     # superpixel threads and with 4, then both presets with the caching allocator's expandable segments.
-    deadline=$((SECONDS + ${SESSION_S:-400}))
-    left() { local t=$((deadline - SECONDS)); [ "$t" -gt "$1" ] && echo "$1" || echo $((t > 5 ? t : 5)); }
-    timeout "$(left 130)" python3 benchmarks/lerf_benchmark.py --preset gpu --device cuda --skip-naive \
-        --iterations "${SPEED_ITERS:-400}" --time-budget-s "${LERF_BUDGET_S:-40}" --kernel-backend triton \
-        --scene-dir /tmp/lerf_scene --work-dir /tmp/lerf_runs --output "$OUT/lerf_train.json" \
-        2>"$OUT/lerf_train.log" | grep -E "iterations/s|held-out cosine"
-    cfg=$(find /tmp/lerf_runs/gpu -name config.yml | sort | tail -1)
+    start_deadline "${SESSION_S:-400}"
+    timeboxed_lerf_run
     [ -n "$cfg" ] && timeout "$(left 150)" python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 \
         --render-frames 1 --repeats 1 --presets lossless --superpixel-workers 0 4 --work-dir /tmp/export_workers \
         --output "$OUT/export_workers.json" --quiet 2>"$OUT/export_workers.log" | head -6
