@@ -30,7 +30,9 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-PATHS = {  # name -> (feature_render_path, heads autocast, kernel_backend, tolerance, feature_head_kernel_layers)
+# name -> (feature_render_path, heads autocast, kernel_backend, tolerance, feature_head_kernel_layers); the names are
+# kept from earlier sessions' JSON: "fused" is the layered head, "fused_all_layers" the default since session 16.
+PATHS = {
     "baseline": ("reference", "float16", "torch", 0.0, "last"),
     "reference_triton": ("reference", "float16", "triton", 0.0, "last"),
     "fused_torch": ("fused", "float16", "torch", 0.0, "last"),

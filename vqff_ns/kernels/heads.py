@@ -402,10 +402,10 @@ take (:data:`_UNFIT_CONFIGURATION`) falls back to the next."""
 
 COMPOSITE_WEIGHT_DESCRIPTORS = False
 """Whether the composite kernel loads its weight tiles through tensor descriptors by default (``TensorDescriptor``:
-the tensor memory accelerator puts them in shared memory without staging them in registers). Off until a GPU times
-it: compiled offline for sm_90 it leaves no spills in any arrangement (the tail, whole matrices: 230 registers and
-none spilled, vs 255 and 336 B through pointers; ``benchmarks/kernel_registers.py``); its speed is
-``benchmarks/composite_kernel_bench.py``'s to tell."""
+the tensor memory accelerator puts them in shared memory without staging them in registers). Off: compiled for
+sm_90 it leaves no spills in any arrangement (``benchmarks/kernel_registers.py``), but on an H200 it sped the layered
+route's tail up 12% and the whole head in one kernel (the default route) not at all
+(``benchmarks/composite_kernel_bench.py``, docs/benchmarks.md "Session 16")."""
 
 
 def composite_weight_descriptors(device: torch.device | str, asked: bool | None = None) -> bool:
