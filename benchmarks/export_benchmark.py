@@ -167,6 +167,15 @@ def compare_exports(path_a: Path, path_b: Path, data_dir: Path, device: torch.de
     }
 
 
+def _allocator_counts() -> dict[str, int]:
+    """The CUDA caching allocator's event counters (empty without CUDA)."""
+    if not torch.cuda.is_available():
+        return {}
+    stats = torch.cuda.memory_stats()
+    keys = ("num_alloc_retries", "num_device_alloc", "num_device_free", "num_sync_all_streams", "num_ooms")
+    return {k: int(stats.get(k, 0)) for k in keys}
+
+
 @contextlib.contextmanager
 def timed_calls(owner: type, name: str):
     """Times every call of ``owner.name`` inside the block (benchmark instrumentation, restored after): yields the
@@ -232,8 +241,10 @@ def bench_run(
         overlap_superpixels=overlap,
         superpixel_workers=workers,
     )
+    allocator_before = _allocator_counts()
     with timed_calls(VQFFWriter, "finalize") as assemble_s:  # the file's assembly from the shards, after the batches
         vqff, stats = export_pipeline(pipeline, config, progress=not args.quiet)
+    allocator = {k: v - allocator_before.get(k, 0) for k, v in _allocator_counts().items()}
     frames = stats.frames
     source = FieldFrameSource(pipeline, config)  # the export's views and feature sets, for the query comparison
     report: dict = {
@@ -258,6 +269,9 @@ def bench_run(
         # What no stage and not the assembly counts (the source's own time besides its render, waits, the setup).
         "unattributed_s_per_frame": (stats.total_s - sum(stats.stages.values()) - sum(assemble_s)) / frames,
         "peak_gpu_mb": None if stats.peak_gpu_bytes is None else stats.peak_gpu_bytes / 2**20,
+        # The caching allocator during the export: device allocations / frees (cudaMalloc / cudaFree, which
+        # synchronize) and retries after freeing the cache (an allocation that found no cached block).
+        "allocator_during_export": allocator,
         "file_mb": output.stat().st_size / 2**20,
         "output": str(output),
         "data_dir": str(pipeline.datamanager.config.data),

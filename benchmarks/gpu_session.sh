@@ -30,9 +30,10 @@
 #   bash benchmarks/gpu_session.sh speed-split # issue 25 (~6 min): the split's gpu tests, benchmarks/split_bench.py
 #                                              # (torch vs the segment kernels), a time-boxed run, its exports
 #                                              # (lossless, paper) with the defaults. SESSION_S (420), SPLIT_EXPORT_PATHS
-#   bash benchmarks/gpu_session.sh speed-export # issue 25 (~5 min): a time-boxed run, the lossless export with 16
-#                                              # and 4 superpixel threads, both presets with expandable segments
-#                                              # (SESSION_S, 400; EXPANDABLE_PRESETS)
+#   bash benchmarks/gpu_session.sh speed-export # issue 25 (~6 min): GPU clocks logged, a time-boxed run, its render
+#                                              # one view vs 40 back to back, the lossless export with 16 / 4 / 1
+#                                              # superpixel threads, EXPANDABLE_PRESETS with expandable
+#                                              # segments (SESSION_S, 520)
 #
 # Each step has its own timeout so that a stage ends (and its results come back) inside the call's limit. Results
 # go to $OUT as a few files (the tool returns at most 8): JSON reports, logs and one tar of the figures.
@@ -157,19 +158,29 @@ speed-split)
     (cd "$OUT" && tar cf logs.tar ./*.log && rm -f ./*.log)
     ;;
 speed-export)
-    # Issue 25, session 16 (~5 min): where the export's render loses time against the render alone (0.177 s/frame
-    # in the lossless export, 0.158 s/view profiled): a time-boxed run, the lossless export with the default
-    # superpixel threads and with 4, then both presets with the caching allocator's expandable segments.
-    start_deadline "${SESSION_S:-400}"
+    # Issue 25, sessions 16-17 (~6 min): where the export's render loses time against the render alone (0.177-0.190
+    # s/frame in the lossless export, 0.158 s/view profiled with RGB): the GPU's clocks, power and throttle reasons
+    # logged all along (gpu_clocks.csv); a time-boxed run; its render timed best-of-3 on one view and over 40
+    # distinct views back to back; the lossless export (its superpixels on the dataset images, all of a batch
+    # submitted at once) with the default, 4 and 1 superpixel threads (1: inline, nothing beside the render; the
+    # caching allocator's counters in each JSON); then EXPANDABLE_PRESETS with expandable segments.
+    start_deadline "${SESSION_S:-520}"
+    nvidia-smi --query-gpu=timestamp,clocks.sm,clocks.mem,power.draw,temperature.gpu,utilization.gpu,clocks_event_reasons.active \
+        --format=csv -lms 250 >"$OUT/gpu_clocks.csv" 2>/dev/null &
+    smi=$!
     timeboxed_lerf_run
-    [ -n "$cfg" ] && timeout "$(left 150)" python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 \
-        --render-frames 1 --repeats 1 --presets lossless --superpixel-workers 0 4 --work-dir /tmp/export_workers \
-        --output "$OUT/export_workers.json" --quiet 2>"$OUT/export_workers.log" | head -6
-    [ -n "$cfg" ] && PYTORCH_CUDA_ALLOC_CONF=expandable_segments:True timeout "$(left 150)" python3 \
+    [ -n "$cfg" ] && timeout "$(left 90)" python3 benchmarks/lerf_render_profile.py --load-config "$cfg" \
+        --output "$OUT/lerf_render_sequence.json" --paths fused_all_layers --skip stages profile guard \
+        --sequence "${SEQUENCE_VIEWS:-40}" 2>"$OUT/lerf_render_sequence.log" | tail -4
+    [ -n "$cfg" ] && timeout "$(left 200)" python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 \
+        --render-frames 1 --repeats 1 --presets lossless --superpixel-workers 0 4 1 \
+        --work-dir /tmp/export_workers --output "$OUT/export_workers.json" --quiet 2>"$OUT/export_workers.log" | head -8
+    [ -n "$cfg" ] && PYTORCH_CUDA_ALLOC_CONF=expandable_segments:True timeout "$(left 120)" python3 \
         benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 --render-frames 1 --repeats 1 \
         --presets ${EXPANDABLE_PRESETS:-lossless paper} --work-dir /tmp/export_expandable \
         --output "$OUT/export_expandable.json" --quiet \
         2>"$OUT/export_expandable.log" | head -6
+    kill "$smi" 2>/dev/null
     (cd "$OUT" && tar cf logs.tar ./*.log && rm -f ./*.log)
     ;;
 lerf)

@@ -159,6 +159,13 @@ def main() -> None:
     parser.add_argument("--downscale", type=float, default=1.0, help="render at 1/N of the dataset resolution")
     parser.add_argument("--skip", nargs="*", default=[], choices=["timing", "stages", "profile", "guard"])
     parser.add_argument("--paths", nargs="*", default=list(PATHS), choices=list(PATHS), help="paths timed")
+    parser.add_argument(
+        "--sequence",
+        type=int,
+        default=0,
+        help="also render this many distinct views back to back per path, without RGB, each timed (what the export "
+        "does, vs the best of --repeats on one view)",
+    )
     args = parser.parse_args()
 
     from vqff_ns.models.lerf import VQFFLerfModelConfig
@@ -221,6 +228,27 @@ def main() -> None:
             if name != "baseline" and "baseline" in t:
                 t[f"speedup_{name}_vs_baseline"] = t["baseline"]["ms_per_view"] / t[name]["ms_per_view"]
         write()
+    if args.sequence > 0:
+        report["sequence"] = {}
+        for name in args.paths:
+            configure(model, name)
+            times = []
+            for i in range(args.sequence):
+                cam = cameras[i % len(cameras) : i % len(cameras) + 1].to(device)
+                sync()
+                t = time.perf_counter()
+                model.render_feature_sets(cam, sets)
+                sync()
+                times.append(time.perf_counter() - t)
+            ms = sorted(1e3 * t for t in times[1:] or times)  # the first view may still compile
+            report["sequence"][name] = {
+                "views": args.sequence,
+                "ms_each": [1e3 * t for t in times],
+                "ms_median": ms[len(ms) // 2],
+                "ms_mean": sum(ms) / len(ms),
+                "ms_min": ms[0],
+            }
+            write()
     if "stages" not in args.skip:
         report["stages"] = {}
         for name in (n for n in ("baseline", "fused", "fused_all_layers", "fused_partial") if n in args.paths):
