@@ -160,7 +160,8 @@ speed-split)
 speed-export)
     # Issue 25, sessions 16-17 (~6 min): where the export's render loses time against the render alone (0.177-0.190
     # s/frame in the lossless export, 0.158 s/view profiled with RGB): the GPU's clocks, power and throttle reasons
-    # logged all along (gpu_clocks.csv); a time-boxed run; its render timed best-of-3 on one view and over 40
+    # logged all along (gpu_clocks.csv); a time-boxed run; its render timed best-of-3 on one view and over 40 (with
+    # the CLIP maps written in place, and copied as before session 17)
     # distinct views back to back; the lossless export (its superpixels on the dataset images, all of a batch
     # submitted at once) with the default, 4 and 1 superpixel threads (1: inline, nothing beside the render; the
     # caching allocator's counters in each JSON); then EXPANDABLE_PRESETS with expandable segments.

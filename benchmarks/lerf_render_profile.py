@@ -230,8 +230,14 @@ def main() -> None:
         write()
     if args.sequence > 0:
         report["sequence"] = {}
-        for name in args.paths:
+        # Each path as it is, and (":copied") with the CLIP maps rendered into new tensors and copied into the
+        # view's map after, as before session 17 (the composite's `out` dropped).
+        for name, copied in ((n, c) for n in args.paths for c in (False, True)):
             configure(model, name)
+            if copied:
+                model._render_language_fused = lambda *a, _inner=model._render_language_fused, **k: _inner(
+                    *a, **{**k, "out": None}
+                )
             times = []
             for i in range(args.sequence):
                 cam = cameras[i % len(cameras) : i % len(cameras) + 1].to(device)
@@ -240,8 +246,10 @@ def main() -> None:
                 model.render_feature_sets(cam, sets)
                 sync()
                 times.append(time.perf_counter() - t)
+            if copied:
+                del model._render_language_fused  # the class's method again
             ms = sorted(1e3 * t for t in times[1:] or times)  # the first view may still compile
-            report["sequence"][name] = {
+            report["sequence"][name + (":copied" if copied else "")] = {
                 "views": args.sequence,
                 "ms_each": [1e3 * t for t in times],
                 "ms_median": ms[len(ms) // 2],

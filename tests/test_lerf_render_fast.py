@@ -182,6 +182,34 @@ def test_clip_composite_checks_its_tolerance_and_kernel_layers():
         field.clip_composite(features, weights, torch.tensor(SCALES), kernel_layers="al")
 
 
+@pytest.mark.parametrize("tolerance", [0.0, 0.005])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
+def test_clip_composite_writes_into_a_slice_of_a_larger_map(tolerance, dtype):
+    """``out=`` (the export's maps, one chunk of rays at a time): the same bytes as a new tensor, written in place,
+    the rest of the map untouched; scale groups of several passes (rows_per_pass) included."""
+    torch.manual_seed(5)
+    field = tiny_model().language_field
+    features, weights = torch.randn(6, 4, field.feature_dim), torch.rand(6, 4)
+    weights[2] = 0.0
+    scales = torch.tensor(SCALES)
+    settings = dict(compute_dtype=dtype, max_rows_per_pass=50, tolerance=tolerance)
+    with torch.no_grad():
+        expected = field.clip_composite(features, weights, scales, **settings)
+        maps = torch.full((len(SCALES), 10, field.clip_dim), 7.0)
+        got = field.clip_composite(features, weights, scales, out=maps[:, 3:9], **settings)
+    assert got.data_ptr() == maps[:, 3:9].data_ptr()
+    assert torch.equal(maps[:, 3:9], expected)
+    assert bool((maps[:, :3] == 7.0).all()) and bool((maps[:, 9:] == 7.0).all())
+
+
+def test_clip_composite_refuses_an_out_it_cannot_fill():
+    field = tiny_model().language_field
+    features, weights, scales = torch.randn(2, 3, field.feature_dim), torch.rand(2, 3), torch.tensor(SCALES)
+    for bad in (torch.empty(len(SCALES), 3, field.clip_dim), torch.empty(len(SCALES), 2, field.clip_dim).half()):
+        with pytest.raises(ValueError, match=r"out must be a float32 tensor of shape \[5, 2, "):
+            field.clip_composite(features, weights, scales, out=bad)
+
+
 def test_dino_composite_is_the_weighted_mean_of_the_head():
     torch.manual_seed(2)
     field = tiny_model().language_field

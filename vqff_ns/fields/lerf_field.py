@@ -176,6 +176,7 @@ class VQFFLanguageField(nn.Module):
         tolerance: float = 0.0,
         counts: CompositeCounts | None = None,
         kernel_layers: KernelLayers = "all",
+        out: Float[Tensor, "M R D"] | None = None,
     ) -> Float[Tensor, "M R D"]:
         """LERF's CLIP render of R rays of K samples at M scales, ``normalize(sum_k w_k normalize(head(f_k, s)))``,
         by three exact rewrites (a test compares it with :meth:`clip` composited per scale):
@@ -212,9 +213,11 @@ class VQFFLanguageField(nn.Module):
             kernel_layers: which hidden layers run inside the composite kernel (:data:`KernelLayers`).
             counts: if given, receives how many (ray, sample) pairs went through the head and how many rays were
                 rendered again (:class:`CompositeCounts`; counting the latter syncs with the GPU once per call).
+            out: a float32 [M, R, D] tensor on the features' device (a slice of a larger map is fine) to write the
+                embeddings into, instead of a new one (the export's render: its maps are written once).
 
         Returns:
-            [M, R, D] unit embeddings (zero for rays of zero weight), float32.
+            [M, R, D] unit embeddings (zero for rays of zero weight), float32 (``out`` when given).
         """
         if not 0.0 <= tolerance < 1.0:
             raise ValueError(f"tolerance must be in [0, 1), got {tolerance}")
@@ -222,11 +225,19 @@ class VQFFLanguageField(nn.Module):
             raise ValueError(f"kernel_layers must be all or last, got {kernel_layers!r}")
         num_rays, num_samples = weights.shape
         scales = scales.to(device=features.device, dtype=torch.float32)
+        shape = (len(scales), num_rays, self.clip_dim)
+        if out is not None and (
+            tuple(out.shape) != shape or out.dtype != torch.float32 or out.device != features.device
+        ):
+            raise ValueError(
+                f"out must be a float32 tensor of shape {list(shape)} on {features.device}, got {out.dtype} "
+                f"{list(out.shape)} on {out.device}"
+            )
         layers = self._plain_layers(self.clip_head)
         if layers is None:
             if counts is not None:
                 counts.head_samples += num_rays * num_samples
-            return torch.stack(
+            rendered = torch.stack(
                 [
                     _normalized(
                         (weights[..., None] * self.clip(features, torch.full_like(weights[..., None], s))).sum(1)
@@ -234,14 +245,16 @@ class VQFFLanguageField(nn.Module):
                     for s in scales.tolist()
                 ]
             )
+            return rendered if out is None else out.copy_(rendered)
         head = _CompositeHead(
             layers, self.feature_dim, scales, compute_dtype, features.is_cuda, kernel_backend, kernel_layers
         )
         if tolerance == 0.0 or num_samples == 1:
             if counts is not None:
                 counts.head_samples += num_rays * num_samples
-            return head.render(features, weights, max_rows_per_pass)[0]
-        return self._clip_composite_partial(features, weights, head, max_rows_per_pass, tolerance, counts)
+            return head.render(features, weights, max_rows_per_pass, out=out)[0]
+        rendered = self._clip_composite_partial(features, weights, head, max_rows_per_pass, tolerance, counts)
+        return rendered if out is None else out.copy_(rendered)
 
     def _clip_composite_partial(
         self,
@@ -401,12 +414,14 @@ class _CompositeHead:
         weights: Float[Tensor, "R K"],
         max_rows_per_pass: int,
         lengths: bool = False,
+        out: Float[Tensor, "M R D"] | None = None,
     ) -> tuple[Float[Tensor, "M R D"], Float[Tensor, "M R"] | None]:
-        """Unit embeddings of R rays of K samples at every scale and, with ``lengths``, each one's length before
-        the normalization, ``|sum_k w_k u_k|``."""
+        """Unit embeddings of R rays of K samples at every scale (written into ``out`` when given: float32, any
+        strides) and, with ``lengths``, each one's length before the normalization, ``|sum_k w_k u_k|``."""
         num_rays, num_samples = weights.shape
         flat = features.reshape(num_rays * num_samples, self.feature_dim).to(self.compute_dtype)
-        rendered = flat.new_empty(self.num_scales, num_rays, self.out_dim, dtype=torch.float32)
+        shape = (self.num_scales, num_rays, self.out_dim)
+        rendered = flat.new_empty(shape, dtype=torch.float32) if out is None else out
         norms = flat.new_empty(self.num_scales, num_rays, dtype=torch.float32) if lengths else None
         group = max(1, max_rows_per_pass // max(flat.shape[0], 1))
         # Every hidden layer in the composite kernel: the first layer's per-sample products, once for all scales.
@@ -436,11 +451,18 @@ class _CompositeHead:
             totals = totals.view(-1, 1).float()
             inverse = 1.0 / totals.clamp_min(1e-30)
             bias = (self.out_bias[None] * (totals * inverse)).to(self.out_dtype)
-            out = torch.addmm(bias, (summed.float() * inverse).to(self.out_dtype), self.out_weight_t).float()
-            rendered[m0:m1] = _normalized(out).view(m1 - m0, num_rays, self.out_dim)
+            ray_sums = torch.addmm(bias, (summed.float() * inverse).to(self.out_dtype), self.out_weight_t)
+            # Normalized straight into the destination: one pass reads the 16-bit sums, the division writes float32
+            # (no float32 copy of the sums, no temporary map, nothing copied after).
+            if ray_sums.dtype == torch.float32:
+                length = ray_sums.norm(dim=-1, keepdim=True)
+            else:
+                length = torch.linalg.vector_norm(ray_sums, dim=-1, keepdim=True, dtype=torch.float32)
+            grouped = (m1 - m0, num_rays, self.out_dim)
+            torch.div(ray_sums.view(grouped), length.clamp_min(1e-12).view(m1 - m0, num_rays, 1), out=rendered[m0:m1])
             if norms is not None:
-                # out = sum_k w_k u_k / sum_k (w_k / |o_k|), and sum_k w_k / |o_k| = totals * peaks.
-                norms[m0:m1] = (out.norm(dim=-1) * totals[:, 0] * peaks).view(m1 - m0, num_rays)
+                # ray_sums = sum_k w_k u_k / sum_k (w_k / |o_k|), and sum_k w_k / |o_k| = totals * peaks.
+                norms[m0:m1] = (length[:, 0] * totals[:, 0] * peaks).view(m1 - m0, num_rays)
         return rendered, norms
 
 

@@ -170,8 +170,11 @@ class LerfFeatureRendering:
                 stats.add(samples.weights)
                 features = self.language_field.encode(samples.positions)
                 if fused:
-                    for feature, maps in self._render_language_fused(features, samples.weights, plan, stats).items():
-                        out[feature][:, start:end] = maps.to(out[feature])
+                    chunk_out = {f: out[f][:, start:end] for f in plan}
+                    maps = self._render_language_fused(features, samples.weights, plan, stats, out=chunk_out)
+                    for feature, rendered in maps.items():
+                        if rendered is not chunk_out[feature]:  # not rendered in place
+                            chunk_out[feature].copy_(rendered)
                     continue
                 with self._heads_autocast():
                     for feature, scales in plan.items():
@@ -247,11 +250,14 @@ class LerfFeatureRendering:
         weights: Float[Tensor, "R K 1"],
         plan: Mapping[str, list[float]],
         stats: FeatureRenderStats,
+        out: Mapping[str, Tensor] | None = None,
     ) -> dict[str, Float[Tensor, "M R D"]]:
         """The sets of ``plan`` for one chunk of rays by the heads' exact rewrites: CLIP by
         :meth:`VQFFLanguageField.clip_composite` (hidden layers in the heads' precision, norms and composites in
         float32; each ray from its heaviest samples within ``config.feature_render_tolerance``), DINO by
-        :meth:`VQFFLanguageField.dino_composite` (float32, every sample)."""
+        :meth:`VQFFLanguageField.dino_composite` (float32, every sample). ``out``: where each set's maps go (the
+        CLIP maps are written there when it is a float32 tensor on the model's device; the returned map is then
+        that tensor)."""
         precision = self.feature_heads_precision()
         compute_dtype = torch.float32 if precision == "float32" else getattr(torch, precision)
         maps: dict[str, Tensor] = {}
@@ -259,6 +265,8 @@ class LerfFeatureRendering:
             if feature == "dino":
                 maps[feature] = self.language_field.dino_composite(features, weights[..., 0])[None]
             else:
+                target = None if out is None else out.get(feature)
+                in_place = target is not None and target.dtype == torch.float32 and target.device == features.device
                 maps[feature] = self.language_field.clip_composite(
                     features,
                     weights[..., 0],
@@ -269,5 +277,6 @@ class LerfFeatureRendering:
                     tolerance=self.config.feature_render_tolerance,
                     counts=stats.clip,
                     kernel_layers=self.config.feature_head_kernel_layers,
+                    out=target if in_place else None,
                 )
         return maps
