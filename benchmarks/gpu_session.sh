@@ -160,9 +160,9 @@ speed-split)
 speed-export)
     # Issue 25, sessions 16-17 (~6 min): where the export's render loses time against the render alone (0.177-0.190
     # s/frame in the lossless export, 0.158 s/view profiled with RGB): the GPU's clocks, power and throttle reasons
-    # logged all along (gpu_clocks.csv); a time-boxed run; its render timed best-of-3 on one view and over 40 (with
-    # the CLIP maps written in place, and copied as before session 17)
-    # distinct views back to back; the lossless export (its superpixels on the dataset images, all of a batch
+    # logged all along (gpu_clocks.csv); a time-boxed run; its render timed best-of-3 on one view and over 40
+    # distinct views back to back (the CLIP maps written in place, and copied as before session 17); the lossless
+    # export (its superpixels on the dataset images, all of a batch
     # submitted at once) with the default, 4 and 1 superpixel threads (1: inline, nothing beside the render; the
     # caching allocator's counters in each JSON); then EXPANDABLE_PRESETS with expandable segments.
     start_deadline "${SESSION_S:-520}"
@@ -170,9 +170,9 @@ speed-export)
         --format=csv -lms 250 >"$OUT/gpu_clocks.csv" 2>/dev/null &
     smi=$!
     timeboxed_lerf_run
-    [ -n "$cfg" ] && timeout "$(left 90)" python3 benchmarks/lerf_render_profile.py --load-config "$cfg" \
-        --output "$OUT/lerf_render_sequence.json" --paths fused_all_layers --skip stages profile guard \
-        --sequence "${SEQUENCE_VIEWS:-40}" 2>"$OUT/lerf_render_sequence.log" | tail -4
+    [ -n "$cfg" ] && timeout "$(left 120)" python3 benchmarks/lerf_render_profile.py --load-config "$cfg" \
+        --output "$OUT/lerf_render_sequence.json" --paths fused_all_layers --skip stages profile --views 4 \
+        --sequence "${SEQUENCE_VIEWS:-40}" --sequence-chunks 38400 76800 2>"$OUT/lerf_render_sequence.log" | tail -4
     [ -n "$cfg" ] && timeout "$(left 200)" python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 \
         --render-frames 1 --repeats 1 --presets lossless --superpixel-workers 0 4 1 \
         --work-dir /tmp/export_workers --output "$OUT/export_workers.json" --quiet 2>"$OUT/export_workers.log" | head -8

@@ -166,6 +166,13 @@ def main() -> None:
         help="also render this many distinct views back to back per path, without RGB, each timed (what the export "
         "does, vs the best of --repeats on one view)",
     )
+    parser.add_argument(
+        "--sequence-chunks",
+        type=int,
+        nargs="*",
+        default=[],
+        help="rays per chunk (eval_num_rays_per_chunk) to run the sequence with, besides the run's own",
+    )
     args = parser.parse_args()
 
     from vqff_ns.models.lerf import VQFFLerfModelConfig
@@ -232,8 +239,12 @@ def main() -> None:
         report["sequence"] = {}
         # Each path as it is, and (":copied") with the CLIP maps rendered into new tensors and copied into the
         # view's map after, as before session 17 (the composite's `out` dropped).
-        for name, copied in ((n, c) for n in args.paths for c in (False, True)):
+        own_chunk = model.config.eval_num_rays_per_chunk
+        variants = [(n, c, own_chunk) for n in args.paths for c in (False, True)]
+        variants += [(n, False, k) for n in args.paths for k in args.sequence_chunks if k != own_chunk]
+        for name, copied, chunk in variants:
             configure(model, name)
+            model.config.eval_num_rays_per_chunk = chunk
             if copied:
                 model._render_language_fused = lambda *a, _inner=model._render_language_fused, **k: _inner(
                     *a, **{**k, "out": None}
@@ -248,9 +259,12 @@ def main() -> None:
                 times.append(time.perf_counter() - t)
             if copied:
                 del model._render_language_fused  # the class's method again
+            model.config.eval_num_rays_per_chunk = own_chunk
             ms = sorted(1e3 * t for t in times[1:] or times)  # the first view may still compile
-            report["sequence"][name + (":copied" if copied else "")] = {
+            key = name + (":copied" if copied else "") + ("" if chunk == own_chunk else f":chunk_{chunk}")
+            report["sequence"][key] = {
                 "views": args.sequence,
+                "rays_per_chunk": chunk,
                 "ms_each": [1e3 * t for t in times],
                 "ms_median": ms[len(ms) // 2],
                 "ms_mean": sum(ms) / len(ms),

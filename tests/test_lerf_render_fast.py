@@ -221,6 +221,27 @@ def test_dino_composite_is_the_weighted_mean_of_the_head():
         torch.testing.assert_close(field.dino_composite(features, weights), expected, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_dino_composite_in_half_precision_stays_at_the_float64_mean(dtype):
+    """The heads' precision on CUDA: 16-bit hidden layers, float32 accumulation, the last layer in float32."""
+    torch.manual_seed(3)
+    field = tiny_model().language_field.double()
+    features = torch.randn(40, 24, field.feature_dim, dtype=torch.float64)
+    weights = torch.softmax(8 * torch.rand(40, 24, dtype=torch.float64), dim=-1)
+    weights[5] = 0.0
+    with torch.no_grad():
+        expected = (weights[..., None] * field.dino(features)).sum(1) / weights.sum(1, keepdim=True).clamp_min(1e-8)
+        field = field.float()
+        got = field.dino_composite(features.float(), weights.float(), compute_dtype=dtype)
+    assert got.dtype == torch.float32 and got.shape == expected.shape
+    assert bool((got[5] == 0).all())
+    keep = torch.arange(40) != 5
+    cosine = F.cosine_similarity(got[keep].double(), expected[keep], dim=-1)
+    assert float(cosine.min()) >= (0.99999 if dtype == torch.float16 else 0.9999)
+    relative = (got[keep].double() - expected[keep]).norm(dim=-1) / expected[keep].norm(dim=-1)
+    assert float(relative.max()) < (5e-3 if dtype == torch.float16 else 3e-2)
+
+
 def test_heads_without_plain_layers_composite_per_scale():
     """A head the rewrites do not cover (here: a skip connection) takes the per-scale definition instead."""
     field = tiny_model().language_field

@@ -308,10 +308,20 @@ class VQFFLanguageField(nn.Module):
             counts.rendered_again += len(rays) - every_sample
         return rendered
 
-    def dino_composite(self, features: Float[Tensor, "R K F"], weights: Float[Tensor, "R K"]) -> Float[Tensor, "R C"]:
+    def dino_composite(
+        self,
+        features: Float[Tensor, "R K F"],
+        weights: Float[Tensor, "R K"],
+        compute_dtype: torch.dtype = torch.float32,
+    ) -> Float[Tensor, "R C"]:
         """The weighted mean of the DINO head over each ray's samples, with the (linear) last layer applied once per
         ray: ``sum_k w_k (W h_k + c) / sum_k w_k = W (sum_k w_k h_k / sum_k w_k) + c`` (zero for rays of zero
-        weight, as the reference). float32."""
+        weight, as the reference). float32.
+
+        ``compute_dtype`` float16 / bfloat16 (the heads' precision on CUDA): the hidden layers on the tensor cores
+        in that dtype (float32 accumulation, the bias and ReLU in the product's epilogue) and the weighted mean as
+        a product with the normalized weights (each ray's a convex combination: no overflow); the last layer, once
+        per ray, in float32. float32: every step in float32."""
         if self.dino_head is None:
             raise ValueError("this language field has no DINO head (it was trained without DINO)")
         weights = weights.float()
@@ -320,10 +330,18 @@ class VQFFLanguageField(nn.Module):
         if layers is None:
             values = self.dino(features)
             return (weights[..., None] * values).sum(dim=-2) / total.clamp_min(1e-8)
-        x = features.float()
-        for layer in layers[:-1]:
-            x = torch.relu(layer(x))
-        mean = torch.einsum("rk,rkh->rh", weights, x) / total.clamp_min(1e-8)
+        if compute_dtype in (torch.float16, torch.bfloat16):
+            num_rays, num_samples = weights.shape
+            x = features.reshape(num_rays * num_samples, -1).to(compute_dtype)
+            for layer in layers[:-1]:
+                x = _linear_relu(x, layer.weight.to(compute_dtype).T, layer.bias.to(compute_dtype))
+            normalized = (weights / total.clamp_min(1e-8)).to(compute_dtype)  # [R, K]
+            mean = torch.bmm(normalized[:, None, :], x.view(num_rays, num_samples, -1)).float()[:, 0]  # [R, H]
+        else:
+            x = features.float()
+            for layer in layers[:-1]:
+                x = torch.relu(layer(x))
+            mean = torch.einsum("rk,rkh->rh", weights, x) / total.clamp_min(1e-8)
         return F.linear(mean, layers[-1].weight) + layers[-1].bias * (total / total.clamp_min(1e-8))
 
     @staticmethod

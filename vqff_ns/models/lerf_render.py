@@ -255,15 +255,15 @@ class LerfFeatureRendering:
         """The sets of ``plan`` for one chunk of rays by the heads' exact rewrites: CLIP by
         :meth:`VQFFLanguageField.clip_composite` (hidden layers in the heads' precision, norms and composites in
         float32; each ray from its heaviest samples within ``config.feature_render_tolerance``), DINO by
-        :meth:`VQFFLanguageField.dino_composite` (float32, every sample). ``out``: where each set's maps go (the
-        CLIP maps are written there when it is a float32 tensor on the model's device; the returned map is then
-        that tensor)."""
+        :meth:`VQFFLanguageField.dino_composite` (hidden layers in the heads' precision, every sample). ``out``:
+        where each set's maps go (the CLIP maps are written there when it is a float32 tensor on the model's
+        device; the returned map is then that tensor)."""
         precision = self.feature_heads_precision()
         compute_dtype = torch.float32 if precision == "float32" else getattr(torch, precision)
         maps: dict[str, Tensor] = {}
         for feature, scales in plan.items():
             if feature == "dino":
-                maps[feature] = self.language_field.dino_composite(features, weights[..., 0])[None]
+                maps[feature] = self.language_field.dino_composite(features, weights[..., 0], compute_dtype)[None]
             else:
                 target = None if out is None else out.get(feature)
                 in_place = target is not None and target.dtype == torch.float32 and target.device == features.device
