@@ -171,7 +171,8 @@ speed-export)
     smi=$!
     timeboxed_lerf_run
     [ -n "$cfg" ] && timeout "$(left 120)" python3 benchmarks/lerf_render_profile.py --load-config "$cfg" \
-        --output "$OUT/lerf_render_sequence.json" --paths fused_all_layers --skip stages profile --views 4 \
+        --output "$OUT/lerf_render_sequence.json" --paths fused_all_layers --skip stages --views 4 \
+        --profile-table "$OUT/lerf_render_profile.txt" --top 40 \
         --sequence "${SEQUENCE_VIEWS:-40}" --sequence-chunks 38400 76800 2>"$OUT/lerf_render_sequence.log" | tail -4
     [ -n "$cfg" ] && timeout "$(left 200)" python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 \
         --render-frames 1 --repeats 1 --presets lossless --superpixel-workers 0 4 1 \

@@ -10,8 +10,9 @@ For one trained run (``--load-config``), the export's feature sets (``model.expo
   * stages: the baseline's and the fused path's renders with every stage synchronized and timed (proposal sampling,
     nerfacto field, language hash grids, CLIP head / composite, DINO head; the rest is "other"). Synchronizing
     serializes the GPU, so the stages sum to more than the timed render;
-  * profile: ``torch.profiler`` of one render of each of those two paths: the top ops by GPU (self) time, and GPU
-    busy time vs wall time (a host-bound render shows a gap); the tables also go to ``--profile-table``;
+  * profile: ``torch.profiler`` of one render of each of "baseline", "fused" and "fused_all_layers" (the default)
+    in ``--paths``: the top ops by GPU (self) time, and GPU busy time vs wall time (a host-bound render shows a
+    gap); the tables also go to ``--profile-table``;
   * guard: on ``--views`` views spread over the split, min and mean cosine over every pixel (CLIP at every scale;
     DINO) of the fused maps and of the baseline's vs the float32 reference render (torch hash grids, float32 heads);
     issue 25's bar: min >= 0.9999 and mean >= 0.99999.
@@ -281,7 +282,7 @@ def main() -> None:
             write()
     if "profile" not in args.skip:
         report["profile"] = {}
-        for name in ("baseline", "fused"):
+        for name in (n for n in ("baseline", "fused", "fused_all_layers") if n in args.paths):
             configure(model, name)
             render(model, camera, sets)
             report["profile"][name], table = profile_render(model, camera, sets, args.top)
