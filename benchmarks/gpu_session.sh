@@ -33,7 +33,8 @@
 #   bash benchmarks/gpu_session.sh speed-export # issue 25 (~6 min): GPU clocks logged, a time-boxed run, its render
 #                                              # one view vs 40 back to back, the lossless export with 16 / 4 / 1
 #                                              # superpixel threads, EXPANDABLE_PRESETS with expandable
-#                                              # segments (SESSION_S, 520)
+#                                              # segments (SESSION_S, 520; SEQUENCE_VIEWS, PROFILE_STACKS,
+#                                              # WORKER_PRESETS, EXPORT_WORKERS, SKIP_EXPANDABLE)
 #
 # Each step has its own timeout so that a stage ends (and its results come back) inside the call's limit. Results
 # go to $OUT as a few files (the tool returns at most 8): JSON reports, logs and one tar of the figures.
@@ -172,12 +173,12 @@ speed-export)
     timeboxed_lerf_run
     [ -n "$cfg" ] && timeout "$(left 120)" python3 benchmarks/lerf_render_profile.py --load-config "$cfg" \
         --output "$OUT/lerf_render_sequence.json" --paths fused_all_layers --skip stages --views 4 \
-        --profile-table "$OUT/lerf_render_profile.txt" --top 40 \
+        --profile-table "$OUT/lerf_render_profile.txt" --top 40 --profile-stacks "${PROFILE_STACKS:-0}" \
         --sequence "${SEQUENCE_VIEWS:-40}" --sequence-chunks 38400 76800 2>"$OUT/lerf_render_sequence.log" | tail -4
-    [ -n "$cfg" ] && timeout "$(left 200)" python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 \
-        --render-frames 1 --repeats 1 --presets lossless --superpixel-workers 0 4 1 \
-        --work-dir /tmp/export_workers --output "$OUT/export_workers.json" --quiet 2>"$OUT/export_workers.log" | head -8
-    [ -n "$cfg" ] && PYTORCH_CUDA_ALLOC_CONF=expandable_segments:True timeout "$(left 120)" python3 \
+    [ -n "$cfg" ] && timeout "$(left 240)" python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 \
+        --render-frames 1 --repeats 1 --presets ${WORKER_PRESETS:-lossless} --superpixel-workers ${EXPORT_WORKERS:-0 4 1} \
+        --work-dir /tmp/export_workers --output "$OUT/export_workers.json" --quiet 2>"$OUT/export_workers.log" | head -12
+    [ -n "$cfg" ] && [ -z "${SKIP_EXPANDABLE:-}" ] && PYTORCH_CUDA_ALLOC_CONF=expandable_segments:True timeout "$(left 120)" python3 \
         benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 --render-frames 1 --repeats 1 \
         --presets ${EXPANDABLE_PRESETS:-lossless paper} --work-dir /tmp/export_expandable \
         --output "$OUT/export_expandable.json" --quiet \

@@ -120,12 +120,12 @@ class StageTimer:
         return {"total_ms": 1e3 * total_s, "stages_ms": ms, "calls": dict(self.calls)}
 
 
-def profile_render(model, camera, sets, table_rows: int) -> tuple[dict, str]:
+def profile_render(model, camera, sets, table_rows: int, stacks: int = 0) -> tuple[dict, str]:
     from torch.profiler import ProfilerActivity, profile
 
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if torch.cuda.is_available() else [])
     sync()
-    with profile(activities=activities) as prof:
+    with profile(activities=activities, with_stack=stacks > 0) as prof:
         _, wall = render(model, camera, sets)
     averages = prof.key_averages()
 
@@ -146,6 +146,11 @@ def profile_render(model, camera, sets, table_rows: int) -> tuple[dict, str]:
     ]
     sort_by = "self_cuda_time_total" if torch.cuda.is_available() else "self_cpu_time_total"
     table = averages.table(sort_by=sort_by, row_limit=table_rows, max_name_column_width=60)
+    if stacks > 0:
+        by_site = prof.key_averages(group_by_stack_n=stacks)
+        table += "\n\n== by call site ==\n" + by_site.table(
+            sort_by=sort_by, row_limit=table_rows, max_name_column_width=60, max_src_column_width=100
+        )
     return {"wall_ms_profiled": 1e3 * wall, "gpu_busy_ms": busy_us / 1e3, "top_ops": top}, table
 
 
@@ -157,6 +162,13 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--views", type=int, default=8, help="views of the quality guard, spread over the split")
     parser.add_argument("--top", type=int, default=25, help="rows of the profile tables")
+    parser.add_argument(
+        "--profile-stacks",
+        type=int,
+        default=0,
+        help="also tabulate the profiled ops by their Python call site (this many innermost frames): which line of "
+        "the render launched them",
+    )
     parser.add_argument("--downscale", type=float, default=1.0, help="render at 1/N of the dataset resolution")
     parser.add_argument("--skip", nargs="*", default=[], choices=["timing", "stages", "profile", "guard"])
     parser.add_argument("--paths", nargs="*", default=list(PATHS), choices=list(PATHS), help="paths timed")
@@ -285,7 +297,7 @@ def main() -> None:
         for name in (n for n in ("baseline", "fused", "fused_all_layers") if n in args.paths):
             configure(model, name)
             render(model, camera, sets)
-            report["profile"][name], table = profile_render(model, camera, sets, args.top)
+            report["profile"][name], table = profile_render(model, camera, sets, args.top, args.profile_stacks)
             tables.append(f"== {name} (top {args.top} ops by self GPU time) ==\n{table}")
             write()
     if "guard" not in args.skip:

@@ -7,6 +7,7 @@ from vqff_ns.data.precomputed import PrecomputedFeatures
 from vqff_ns.eval.masks import mask_iou
 from vqff_ns.eval.metrics import dense_query
 from vqff_ns.quantize.quantizer import FeatureSetInfo, FrameSource, QuantizerConfig, quantize_frames
+from vqff_ns.quantize.runner import default_superpixel_workers
 from vqff_ns.quantize.stages import quantize_batch
 from vqff_ns.quantize.superpixels import SuperpixelConfig, patch_size_for_segments
 from vqff_ns.query.masks import QueryEngine
@@ -440,3 +441,12 @@ def test_zero_features_get_a_zero_code_not_a_real_one(blocky_frame, tmp_path):
     assert np.allclose(result.relevancy_map(0)[zero_px], zero_score, atol=1e-3)
     gt = (regions == 0) & ~zero_px
     assert mask_iou(result.mask(0), gt) > 0.8
+
+
+@pytest.mark.parametrize(
+    ("cores", "processes", "expected"),
+    [(1, 1, 1), (2, 1, 2), (4, 1, 2), (8, 1, 2), (16, 1, 4), (128, 1, 4), (16, 8, 2), (32, 2, 4), (3, 4, 1)],
+)
+def test_default_superpixel_workers_is_a_quarter_of_the_cores_from_2_to_4(monkeypatch, cores, processes, expected):
+    monkeypatch.setattr("os.sched_getaffinity", lambda _: set(range(cores)), raising=False)
+    assert default_superpixel_workers(processes) == expected
