@@ -418,7 +418,7 @@ def main() -> None:
         nargs="+",
         type=int,
         default=[0],
-        help="ExportConfig.superpixel_workers, one export each (0: the default, a quarter of the cores, 2 to 4)",
+        help="ExportConfig.superpixel_workers, one export each (0: the default, the process's cores up to 16)",
     )
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args()

@@ -34,7 +34,8 @@
 #                                              # one view vs 40 back to back, the lossless export with 16 / 4 / 1
 #                                              # superpixel threads, EXPANDABLE_PRESETS with expandable
 #                                              # segments (SESSION_S, 520; SEQUENCE_VIEWS, PROFILE_STACKS,
-#                                              # WORKER_PRESETS, EXPORT_WORKERS, SKIP_EXPANDABLE)
+#                                              # WORKER_PRESETS, EXPORT_WORKERS, EXPORT_OVERLAP,
+#                                              # SKIP_EXPANDABLE)
 #
 # Each step has its own timeout so that a stage ends (and its results come back) inside the call's limit. Results
 # go to $OUT as a few files (the tool returns at most 8): JSON reports, logs and one tar of the figures.
@@ -177,6 +178,7 @@ speed-export)
         --sequence "${SEQUENCE_VIEWS:-40}" --sequence-chunks 38400 76800 2>"$OUT/lerf_render_sequence.log" | tail -4
     [ -n "$cfg" ] && timeout "$(left 240)" python3 benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 \
         --render-frames 1 --repeats 1 --presets ${WORKER_PRESETS:-lossless} --superpixel-workers ${EXPORT_WORKERS:-0 4 1} \
+        --overlap-superpixels ${EXPORT_OVERLAP:-on} \
         --work-dir /tmp/export_workers --output "$OUT/export_workers.json" --quiet 2>"$OUT/export_workers.log" | head -12
     [ -n "$cfg" ] && [ -z "${SKIP_EXPANDABLE:-}" ] && PYTORCH_CUDA_ALLOC_CONF=expandable_segments:True timeout "$(left 120)" python3 \
         benchmarks/export_benchmark.py --load-config "$cfg" --downscale 1 --render-frames 1 --repeats 1 \

@@ -444,9 +444,8 @@ def test_zero_features_get_a_zero_code_not_a_real_one(blocky_frame, tmp_path):
 
 
 @pytest.mark.parametrize(
-    ("cores", "processes", "expected"),
-    [(1, 1, 1), (2, 1, 2), (4, 1, 2), (8, 1, 2), (16, 1, 4), (128, 1, 4), (16, 8, 2), (32, 2, 4), (3, 4, 1)],
+    ("cores", "processes", "expected"), [(1, 1, 1), (2, 1, 2), (16, 1, 16), (64, 1, 16), (16, 8, 2)]
 )
-def test_default_superpixel_workers_is_a_quarter_of_the_cores_from_2_to_4(monkeypatch, cores, processes, expected):
+def test_default_superpixel_workers_is_the_process_share_of_the_cores_up_to_16(monkeypatch, cores, processes, expected):
     monkeypatch.setattr("os.sched_getaffinity", lambda _: set(range(cores)), raising=False)
     assert default_superpixel_workers(processes) == expected

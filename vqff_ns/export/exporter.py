@@ -75,8 +75,8 @@ class ExportConfig:
     resolution (``label_resolution='image'``: the default, lossless preset; a rendered RGB would be at the
     features'), else the rendered RGB (``--preset paper``)."""
     superpixel_workers: int | None = None
-    """Threads computing a batch's superpixels while its feature maps render (None: a quarter of the CPU cores, 2
-    to 4; 1: one frame at a time, inline). Does not change the file."""
+    """Threads computing a batch's superpixels while its feature maps render (None: one per CPU core, up to 16;
+    1: one frame at a time, inline). Does not change the file."""
     overlap_superpixels: bool = True
     """Where the superpixel image comes out of the same render as the feature maps (the rendered RGB of a one-pass
     model: vqff-lerf, vqff-langsplat on the CPU, ``--output-name``), compute a frame's superpixels on those threads

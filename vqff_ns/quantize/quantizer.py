@@ -245,8 +245,8 @@ def quantize_frames(
     always do). ``progress``: True, a Rich bar (on rank 0); False, none; or a :class:`QuantizeProgress`. ``on_batch``
     is called after each batch is written (e.g. for timing reports). ``superpixel_workers``: threads computing a
     batch's superpixels ahead of its frames when the source offers them (:meth:`FrameSource.superpixel_input`); None:
-    a quarter of the CPU cores, 2 to 4 (:func:`default_superpixel_workers`), 1: inline. ``frame_size``:
-    :attr:`QuantizeJob.frame_size`. ``overlap_superpixels``: the superpixels of a frame the source does not offer ahead (it gives its superpixel image with its features,
+    one per CPU core up to 16, 1: inline. ``frame_size``: :attr:`QuantizeJob.frame_size`. ``overlap_superpixels``:
+    the superpixels of a frame the source does not offer ahead (it gives its superpixel image with its features,
     e.g. from one render) are computed on the worker threads while the next frame renders, and its local
     quantization follows that render (a batch's last frame at once): two frames' maps exist at a time instead of
     one. Frames offered ahead are not held back; without threads (``superpixel_workers=1``) nothing overlaps. The

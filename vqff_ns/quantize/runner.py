@@ -30,20 +30,14 @@ from vqff_ns.quantize.stages import (
 
 
 def default_superpixel_workers(processes_on_host: int = 1) -> int:
-    """Threads for superpixels ahead of the frames: a quarter of this process's share of the CPU cores it may use
-    (the host's cores over ``processes_on_host``, e.g. torchrun's local world size), at least 2 and at most 4 (never
-    more than that share).
-
-    Few on purpose: a superpixel thread is far faster than a frame's render (two keep ahead of the export on an
-    H200), and every busy thread takes CPU time from the thread that launches the render and the split. On an H200
-    with 16 cores, the lossless export took 0.306 s/frame with 16 threads and 0.259 with 4 (its render 0.162 ->
-    0.149, the split 0.064 -> 0.026; docs/benchmarks.md, session 17)."""
+    """Threads for superpixels ahead of the frames: this process's share of the CPU cores it may use (the host's
+    cores over ``processes_on_host``, e.g. torchrun's local world size), up to 16. (Measured on an H100 with 16
+    cores, session 17: once the kernels are compiled, 2 and 16 threads export alike, lossless and paper.)"""
     try:
         cores = len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
         cores = os.cpu_count() or 1
-    share = max(1, cores // max(1, processes_on_host))
-    return min(share, max(2, min(4, share // 4)))
+    return max(1, min(16, cores // max(1, processes_on_host)))
 
 
 class BatchRunner:
