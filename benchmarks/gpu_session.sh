@@ -35,7 +35,7 @@
 #                                              # superpixel threads, EXPANDABLE_PRESETS with expandable
 #                                              # segments (SESSION_S, 520; SEQUENCE_VIEWS, PROFILE_STACKS,
 #                                              # WORKER_PRESETS, EXPORT_WORKERS, EXPORT_OVERLAP,
-#                                              # SKIP_EXPANDABLE)
+#                                              # SKIP_RENDER_PROFILE, SKIP_EXPANDABLE)
 #
 # Each step has its own timeout so that a stage ends (and its results come back) inside the call's limit. Results
 # go to $OUT as a few files (the tool returns at most 8): JSON reports, logs and one tar of the figures.
@@ -172,7 +172,7 @@ speed-export)
         --format=csv -lms 250 >"$OUT/gpu_clocks.csv" 2>/dev/null &
     smi=$!
     timeboxed_lerf_run
-    [ -n "$cfg" ] && timeout "$(left 120)" python3 benchmarks/lerf_render_profile.py --load-config "$cfg" \
+    [ -n "$cfg" ] && [ -z "${SKIP_RENDER_PROFILE:-}" ] && timeout "$(left 120)" python3 benchmarks/lerf_render_profile.py --load-config "$cfg" \
         --output "$OUT/lerf_render_sequence.json" --paths fused_all_layers --skip stages --views 4 \
         --profile-table "$OUT/lerf_render_profile.txt" --top 40 --profile-stacks "${PROFILE_STACKS:-0}" \
         --sequence "${SEQUENCE_VIEWS:-40}" --sequence-chunks 38400 76800 2>"$OUT/lerf_render_sequence.log" | tail -4
