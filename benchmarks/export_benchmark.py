@@ -269,8 +269,8 @@ def bench_run(
         # What no stage and not the assembly counts (the source's own time besides its render, waits, the setup).
         "unattributed_s_per_frame": (stats.total_s - sum(stats.stages.values()) - sum(assemble_s)) / frames,
         "peak_gpu_mb": None if stats.peak_gpu_bytes is None else stats.peak_gpu_bytes / 2**20,
-        # The caching allocator during the export: device allocations / frees (cudaMalloc / cudaFree, which
-        # synchronize) and retries after freeing the cache (an allocation that found no cached block).
+        # The caching allocator during the export: device allocations / frees (cudaMalloc / cudaFree: a request no
+        # cached block could serve) and retries (a cudaMalloc that failed, the cache freed and the call retried).
         "allocator_during_export": allocator,
         "file_mb": output.stat().st_size / 2**20,
         "output": str(output),

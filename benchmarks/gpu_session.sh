@@ -171,6 +171,7 @@ speed-export)
     nvidia-smi --query-gpu=timestamp,clocks.sm,clocks.mem,power.draw,temperature.gpu,utilization.gpu,clocks_event_reasons.active \
         --format=csv -lms 250 >"$OUT/gpu_clocks.csv" 2>/dev/null &
     smi=$!
+    trap 'kill "$smi" 2>/dev/null' EXIT
     timeboxed_lerf_run
     [ -n "$cfg" ] && [ -z "${SKIP_RENDER_PROFILE:-}" ] && timeout "$(left 120)" python3 benchmarks/lerf_render_profile.py --load-config "$cfg" \
         --output "$OUT/lerf_render_sequence.json" --paths fused_all_layers --skip stages --views 4 \

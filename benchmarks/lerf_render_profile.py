@@ -250,10 +250,11 @@ def main() -> None:
         write()
     if args.sequence > 0:
         report["sequence"] = {}
-        # Each path as it is, and (":copied") with the CLIP maps rendered into new tensors and copied into the
-        # view's map after, as before session 17 (the composite's `out` dropped).
+        # Each path as it is and, for the exact fused paths, ":copied": the CLIP maps rendered into new tensors
+        # and copied into the view's map after (the composite's `out` dropped; the rest of the render the same).
         own_chunk = model.config.eval_num_rays_per_chunk
-        variants = [(n, c, own_chunk) for n in args.paths for c in (False, True)]
+        in_place = [n for n in args.paths if PATHS[n][0] == "fused" and PATHS[n][3] == 0.0]
+        variants = [(n, False, own_chunk) for n in args.paths] + [(n, True, own_chunk) for n in in_place]
         variants += [(n, False, k) for n in args.paths for k in args.sequence_chunks if k != own_chunk]
         for name, copied, chunk in variants:
             configure(model, name)

@@ -202,6 +202,18 @@ def test_clip_composite_writes_into_a_slice_of_a_larger_map(tolerance, dtype):
     assert bool((maps[:, :3] == 7.0).all()) and bool((maps[:, 9:] == 7.0).all())
 
 
+def test_fused_maps_in_another_dtype_are_the_float32_maps_converted():
+    """render_feature_sets(dtype=float16): the CLIP maps cannot be written in place, so they are copied."""
+    model = tiny_model()
+    model.config.feature_render_path = "fused"
+    sets = {"clip": SCALES, "dino": [0.0]}
+    full = model.render_feature_sets(make_camera(), sets).maps
+    half = model.render_feature_sets(make_camera(), sets, dtype=torch.float16).maps
+    for name in sets:
+        assert half[name].dtype == torch.float16
+        assert torch.equal(half[name], full[name].half())
+
+
 def test_clip_composite_refuses_an_out_it_cannot_fill():
     field = tiny_model().language_field
     features, weights, scales = torch.randn(2, 3, field.feature_dim), torch.rand(2, 3), torch.tensor(SCALES)
@@ -240,6 +252,12 @@ def test_dino_composite_in_half_precision_stays_at_the_float64_mean(dtype):
     assert float(cosine.min()) >= (0.99999 if dtype == torch.float16 else 0.9999)
     relative = (got[keep].double() - expected[keep]).norm(dim=-1) / expected[keep].norm(dim=-1)
     assert float(relative.max()) < (5e-3 if dtype == torch.float16 else 3e-2)
+
+
+def test_dino_composite_refuses_a_compute_dtype_it_does_not_run():
+    field = tiny_model().language_field
+    with pytest.raises(ValueError, match="compute_dtype must be float32, float16 or bfloat16, got torch.float64"):
+        field.dino_composite(torch.randn(2, 3, field.feature_dim), torch.rand(2, 3), compute_dtype=torch.float64)
 
 
 def test_heads_without_plain_layers_composite_per_scale():

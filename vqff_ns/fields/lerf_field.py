@@ -217,7 +217,9 @@ class VQFFLanguageField(nn.Module):
                 embeddings into, instead of a new one (the export's render: its maps are written once).
 
         Returns:
-            [M, R, D] unit embeddings (zero for rays of zero weight), float32 (``out`` when given).
+            [M, R, D] unit embeddings (zero for rays of zero weight), float32 (``out`` when given). For renders
+            only: no gradient flows through it (its products use fused epilogues, ``_linear_relu``, and write in
+            place).
         """
         if not 0.0 <= tolerance < 1.0:
             raise ValueError(f"tolerance must be in [0, 1), got {tolerance}")
@@ -253,8 +255,7 @@ class VQFFLanguageField(nn.Module):
             if counts is not None:
                 counts.head_samples += num_rays * num_samples
             return head.render(features, weights, max_rows_per_pass, out=out)[0]
-        rendered = self._clip_composite_partial(features, weights, head, max_rows_per_pass, tolerance, counts)
-        return rendered if out is None else out.copy_(rendered)
+        return self._clip_composite_partial(features, weights, head, max_rows_per_pass, tolerance, counts, out)
 
     def _clip_composite_partial(
         self,
@@ -264,8 +265,10 @@ class VQFFLanguageField(nn.Module):
         max_rows_per_pass: int,
         tolerance: float,
         counts: CompositeCounts | None,
+        out: Float[Tensor, "M R D"] | None = None,
     ) -> Float[Tensor, "M R D"]:
-        """:meth:`clip_composite` with ``tolerance`` > 0: each ray from its heaviest samples, certified."""
+        """:meth:`clip_composite` with ``tolerance`` > 0: each ray from its heaviest samples, certified (into
+        ``out`` when given)."""
         num_rays, num_samples = weights.shape
         sorted_weights, order = weights.float().sort(dim=-1, descending=True)
         kept = sorted_weights.cumsum(dim=-1)  # [R, K]: the weight of the k + 1 heaviest samples
@@ -278,7 +281,8 @@ class VQFFLanguageField(nn.Module):
         # Rays grouped by tier: one stable sort and one count (a single host sync).
         by_tier = torch.sort(tier, stable=True)[1]
         per_tier = torch.bincount(tier, minlength=len(sizes) + 1).tolist()
-        rendered = features.new_zeros(head.num_scales, num_rays, head.out_dim, dtype=torch.float32)
+        shape = (head.num_scales, num_rays, head.out_dim)
+        rendered = features.new_zeros(shape, dtype=torch.float32) if out is None else out.zero_()
         again = torch.zeros(num_rays, dtype=torch.bool, device=weights.device)
         samples_used = every_sample = 0
         start = per_tier[0]
@@ -320,10 +324,12 @@ class VQFFLanguageField(nn.Module):
 
         ``compute_dtype`` float16 / bfloat16 (the heads' precision on CUDA): the hidden layers on the tensor cores
         in that dtype (float32 accumulation, the bias and ReLU in the product's epilogue) and the weighted mean as
-        a product with the normalized weights (each ray's a convex combination: no overflow); the last layer, once
-        per ray, in float32. float32: every step in float32."""
+        a product with the normalized weights (each ray's a convex combination: no overflow; the mean comes out
+        in that dtype); the last layer, once per ray, in float32. float32: every step in float32."""
         if self.dino_head is None:
             raise ValueError("this language field has no DINO head (it was trained without DINO)")
+        if compute_dtype not in (torch.float32, torch.float16, torch.bfloat16):
+            raise ValueError(f"compute_dtype must be float32, float16 or bfloat16, got {compute_dtype}")
         weights = weights.float()
         total = weights.sum(dim=-1, keepdim=True)
         layers = self._plain_layers(self.dino_head)
@@ -477,7 +483,8 @@ class _CompositeHead:
             else:
                 length = torch.linalg.vector_norm(ray_sums, dim=-1, keepdim=True, dtype=torch.float32)
             grouped = (m1 - m0, num_rays, self.out_dim)
-            torch.div(ray_sums.view(grouped), length.clamp_min(1e-12).view(m1 - m0, num_rays, 1), out=rendered[m0:m1])
+            divisor = length.clamp_min(1e-12).view(m1 - m0, num_rays, 1)
+            torch.div(ray_sums.view(grouped), divisor, out=rendered[m0:m1])
             if norms is not None:
                 # ray_sums = sum_k w_k u_k / sum_k (w_k / |o_k|), and sum_k w_k / |o_k| = totals * peaks.
                 norms[m0:m1] = (length[:, 0] * totals[:, 0] * peaks).view(m1 - m0, num_rays)

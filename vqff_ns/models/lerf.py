@@ -93,7 +93,8 @@ class VQFFLerfModelConfig(NerfactoModelConfig):
     feature_render_path: Literal["auto", "fused", "reference"] = "auto"
     """How render_feature_scales / render_feature_sets (the export) evaluate the language heads. fused: the exact
     rewrites of VQFFLanguageField.clip_composite / dino_composite (first CLIP layer once per sample, all scales in
-    one batched computation, compositing before the last linear layer, float32 norms and composites); reference: the
+    one batched computation, compositing before the last linear layer; CLIP's norms and composites in float32, DINO's
+    hidden layer and weighted mean in the heads' precision, its last layer in float32); reference: the
     heads once per scale on every language sample, as get_outputs does; auto: fused on CUDA, reference on the CPU
     (whose exports then stay byte-identical to the reference's)."""
     feature_render_tolerance: float = 0.0

@@ -31,8 +31,7 @@ from vqff_ns.quantize.stages import (
 
 def default_superpixel_workers(processes_on_host: int = 1) -> int:
     """Threads for superpixels ahead of the frames: this process's share of the CPU cores it may use (the host's
-    cores over ``processes_on_host``, e.g. torchrun's local world size), up to 16. (Measured on an H100 with 16
-    cores, session 17: once the kernels are compiled, 2 and 16 threads export alike, lossless and paper.)"""
+    cores over ``processes_on_host``, e.g. torchrun's local world size), up to 16."""
     try:
         cores = len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
