@@ -65,7 +65,10 @@ langsplat_train_export() {
 start_deadline() { deadline=$((SECONDS + $1)); }
 left() { local t=$((deadline - SECONDS)); [ "$t" -gt "$1" ] && echo "$1" || echo $((t > 5 ? t : 5)); }
 # A time-boxed gpu-preset vqff-lerf run with the Triton grids (SPEED_ITERS, LERF_BUDGET_S); sets cfg to its config.
+# The scene is written first, with its own timeout (58 s on one slow host: inside the run's it cost a call).
 timeboxed_lerf_run() {
+    timeout "$(left 120)" python3 benchmarks/lerf_benchmark.py --preset gpu --scene-dir /tmp/lerf_scene --scene-only \
+        2>"$OUT/lerf_scene.log" | tail -1
     timeout "$(left 130)" python3 benchmarks/lerf_benchmark.py --preset gpu --device cuda --skip-naive \
         --iterations "${SPEED_ITERS:-400}" --time-budget-s "${LERF_BUDGET_S:-40}" --kernel-backend triton \
         --scene-dir /tmp/lerf_scene --work-dir /tmp/lerf_runs --output "$OUT/lerf_train.json" \

@@ -338,6 +338,9 @@ def main() -> None:
     parser.add_argument("--skip-naive", action="store_true", help="time only the amortized multi-scale render")
     parser.add_argument("--repeats", type=int, default=None, help="timed repeats of each render (best is kept)")
     parser.add_argument("--scene-dir", type=Path, default=Path("bench_out/lerf_scene"))
+    parser.add_argument(
+        "--scene-only", action="store_true", help="write (or reuse) the preset's scene and stop: no training"
+    )
     parser.add_argument("--work-dir", type=Path, default=Path("bench_out/lerf_runs"))
     parser.add_argument("--output", type=Path, default=None)
     parser.add_argument(
@@ -358,6 +361,9 @@ def main() -> None:
     from nerfstudio.engine.trainer import Trainer
 
     scene_dir = write_scene(args.scene_dir / args.preset, preset["scene"])
+    if args.scene_only:
+        print(f"the scene is in {scene_dir}")
+        return
     config = trainer_config(args, preset, scene_dir, args.work_dir / args.preset)
     config.set_timestamp()
     torch.manual_seed(args.seed)
