@@ -42,6 +42,8 @@ HEAD_RUNS = [  # (column block, launch configuration, weight tiles through tenso
 ]
 """composite_head's (column block, launch configuration, descriptors) runs timed; ``BEST_HEAD`` is the fastest
 configuration at the default column block and weight loads."""
+STREAM_RUNS = [(128, 8, 1), (128, 8, 2), (128, 8, 3), (64, 4, 3)]
+"""``composite_head(streamed=True)``'s launch configurations timed (rows, warps, stages: the weight tiles in flight)."""
 LAYERED_RUNS = [(64, False), (None, True), (64, True)]
 """The layered route's tail also timed with these (column block, weight tiles through tensor descriptors)."""
 
@@ -170,11 +172,11 @@ def bench_head(args, report: dict, tail_blocks, gram, gram_bias, bias_sq):
             weight_descriptors=descriptors,
         )  # fmt: skip
 
-    def fused(config, part, descriptors):
+    def fused(config, part, descriptors, streamed=False):
         pre = features @ first_t
         return composite_head(
             pre, group_bias, hidden, weights, gram, gram_bias, bias_sq, "triton", blocks=[config], part=part,
-            weight_descriptors=descriptors,
+            weight_descriptors=descriptors, streamed=streamed,
         )  # fmt: skip
 
     def to_layered(sums) -> float:
@@ -204,6 +206,9 @@ def bench_head(args, report: dict, tail_blocks, gram, gram_bias, bias_sq):
         runs.append(timed(entry, lambda c=config, p=part, d=descriptors: fused(c, p, d)))
         if part == COMPOSITE_PART and not descriptors and "ms" in entry and (best is None or entry["ms"] < best[1]):
             best = (config, entry["ms"])
+    for config in STREAM_RUNS:
+        entry = {"route": "composite_head streamed", "config": config}
+        runs.append(timed(entry, lambda c=config: fused(c, None, False, streamed=True)))
     report["head"] = {"flop_per_pass": flop, "runs": runs}
     return None if best is None else best[0]
 

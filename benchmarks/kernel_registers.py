@@ -10,8 +10,8 @@ the Triton release the GPU machines have (install it elsewhere and put it first 
 
 Each row is (column block, rows, warps, stages, hidden layers in the kernel, the scale's bias first, weight tiles
 through tensor descriptors): the head (``composite_head``, 3 hidden layers, bias first) and the tail
-(``composite_tail``, the last hidden layer) at vqff-lerf's width 256 and 24 samples a ray. About 5-30 s a row on a
-laptop CPU.
+(``composite_tail``, the last hidden layer) at vqff-lerf's width 256 and 24 samples a ray; then the streamed head
+kernel (``composite_head(streamed=True)``) per (rows, warps, stages). About 5-30 s a row on a laptop CPU.
 """
 
 from __future__ import annotations
@@ -37,6 +37,8 @@ ROWS = [  # (part, block rows, warps, stages, num_hidden, has_group_bias, weight
     (256, 128, 8, 1, 1, False, True),
     (64, 128, 8, 1, 1, False, True),
 ]
+STREAM_ROWS = [(128, 8, 1), (128, 8, 2), (128, 8, 3), (64, 4, 3)]
+"""The streamed head kernel's (rows, warps, stages): its stages are the weight tiles in flight."""
 POINTERS_16 = ("x_ptr", "hidden_t_ptr", "hidden_bias_ptr", "gram_ptr", "gram_bias_ptr")
 WEIGHT_POINTERS = ("hidden_t_ptr", "gram_ptr")
 POINTERS_32 = ("group_bias_ptr", "weights_ptr", "sums_ptr", "totals_ptr", "peaks_ptr", "bias_sq_ptr")
@@ -44,7 +46,6 @@ POINTERS_32 = ("group_bias_ptr", "weights_ptr", "sums_ptr", "totals_ptr", "peaks
 
 def compile_row(row: tuple, arch: int, width: int, samples: int) -> dict:
     import triton
-    from triton.backends.compiler import GPUTarget
     from triton.compiler import ASTSource
 
     from vqff_ns.kernels import heads_triton
@@ -78,13 +79,53 @@ def compile_row(row: tuple, arch: int, width: int, samples: int) -> dict:
     entry = {"part": part, "rows": block_rows, "warps": warps, "stages": stages, "num_hidden": num_hidden}
     entry["weight_descriptors"] = descriptors
     entry["group_bias"] = group_bias
+    return entry | _compiled_report(source, arch, warps, stages)
+
+
+def compile_stream_row(row: tuple, arch: int, width: int, samples: int) -> dict:
+    """:func:`compile_row` for ``heads_triton.composite_stream_kernel`` (the head, 3 hidden layers): (rows, warps,
+    stages)."""
+    import triton
+    from triton.compiler import ASTSource
+
+    from vqff_ns.kernels import heads_triton
+
+    block_rows, warps, stages = row
+    rays_per_block = block_rows // samples
+    constants = {
+        "width": width,
+        "samples": samples,
+        "num_hidden": 3,
+        "rays_per_block": rays_per_block,
+        "block_rays": max(16, 1 << (rays_per_block - 1).bit_length()),
+        "block_rows": block_rows,
+        "has_peaks": False,
+        "stages": stages,
+    }
+    pointers_16 = ("x_ptr", "matrices_ptr", "hidden_bias_ptr", "gram_bias_ptr")
+    signature = {name: "*fp16" for name in pointers_16} | {name: "*fp32" for name in POINTERS_32}
+    signature |= {"num_rays": "i32"} | {name: "constexpr" for name in constants}
+    kernel_fn = triton.jit(heads_triton.composite_stream_kernel)
+    divisible = (*pointers_16, *POINTERS_32, "num_rays")
+    attrs = {(kernel_fn.arg_names.index(name),): [["tt.divisibility", 16]] for name in divisible}
+    source = ASTSource(fn=kernel_fn, signature=signature, constexprs=constants, attrs=attrs)
+    entry = {"kernel": "composite_stream_kernel", "rows": block_rows, "warps": warps, "stages": stages}
+    return entry | _compiled_report(source, arch, warps, stages)
+
+
+def _compiled_report(source, arch: int, warps: int, stages: int) -> dict:
+    """Registers, spills, shared memory, tensor-core instructions and waits, asynchronous copies of ``source``
+    compiled for ``arch`` (or the error)."""
+    import triton
+    from triton.backends.compiler import GPUTarget
+
     try:
         kernel = triton.compile(
             source, target=GPUTarget("cuda", arch, 32), options={"num_warps": warps, "num_stages": stages}
         )
     except Exception as error:  # e.g. ptxas: too few registers a thread for an instruction at 16 warps
         fatal = [line for line in str(error).splitlines() if "fatal" in line]
-        return entry | {"error": f"{type(error).__name__}: {(fatal or [str(error)[:200]])[0]}"}
+        return {"error": f"{type(error).__name__}: {(fatal or [str(error)[:200]])[0]}"}
     ptx = kernel.asm["ptx"]
     ptxas = Path(triton.__file__).parent / "backends" / "nvidia" / "bin" / "ptxas"
     suffix = "a" if arch >= 90 else ""
@@ -98,13 +139,14 @@ def compile_row(row: tuple, arch: int, width: int, samples: int) -> dict:
         ).stderr
     spills = re.search(r"(\d+) bytes spill stores, (\d+) bytes spill loads", info)
     registers = re.search(r"Used (\d+) registers", info)
-    return entry | {
+    return {
         "registers": int(registers.group(1)) if registers else None,
         "spill_store_bytes": int(spills.group(1)) if spills else None,
         "spill_load_bytes": int(spills.group(2)) if spills else None,
         "shared_bytes": kernel.metadata.shared,
         "wgmma": ptx.count("wgmma.mma_async"),
         "wgmma_waits": ptx.count("wgmma.wait_group"),
+        "async_copies": ptx.count("cp.async"),
     }
 
 
@@ -120,6 +162,9 @@ def main() -> None:
     report = {"triton": triton.__version__, "arch": args.arch, "rows": []}
     for row in ROWS:
         report["rows"].append(compile_row(row, args.arch, args.width, args.samples))
+        print(json.dumps(report["rows"][-1]), flush=True)
+    for row in STREAM_ROWS:
+        report["rows"].append(compile_stream_row(row, args.arch, args.width, args.samples))
         print(json.dumps(report["rows"][-1]), flush=True)
     if args.output is not None:
         args.output.parent.mkdir(parents=True, exist_ok=True)

@@ -336,6 +336,37 @@ def test_composite_head_is_the_tail_after_the_first_layers(groups, rays, samples
         composite_head(pre, group_bias, hidden, weights, gram, gram_bias, bias_sq, "triton", part=8)
 
 
+@pytest.mark.parametrize(("groups", "rays", "samples", "layers", "width"), [(3, 11, 24, 2, 32), (1, 3, 130, 3, 64)])
+def test_the_streamed_head_kernel_gives_the_tile_kernels_bits(monkeypatch, groups, rays, samples, layers, width):
+    """composite_stream_kernel (interpreted) does the tile kernel's products at half-width column blocks in one
+    loop over the weight tiles: the same sums, totals and peaks, bit for bit; float32 and half inputs; chosen by
+    ``streamed`` or VQFF_COMPOSITE_HEAD_KERNEL."""
+    g = torch.Generator().manual_seed(groups * 7 + samples)
+    pre = torch.randn(rays * samples, width, generator=g)
+    group_bias = torch.randn(groups, width, generator=g)
+    weights = torch.rand(rays, samples, generator=g) * (torch.rand(rays, samples, generator=g) > 0.2)
+    weights[1] = 0.0
+    out_w, out_b = torch.randn(40, width, generator=g) / width**0.5, torch.randn(40, generator=g)
+    hidden = [
+        (torch.randn(width, width, generator=g) / width**0.5, torch.randn(width, generator=g)) for _ in range(layers)
+    ]
+    gram, gram_bias, bias_sq = out_w.T @ out_w, 2 * out_w.T @ out_b, float(out_b.square().sum())
+    for dtype in (torch.float32, torch.float16):
+        cast = [(w.to(dtype), b.to(dtype)) for w, b in hidden]
+        args = (pre.to(dtype), group_bias, cast, weights, gram.to(dtype), gram_bias.to(dtype), bias_sq, "triton")
+        tile_peaks, stream_peaks = torch.empty(groups * rays), torch.empty(groups * rays)
+        tiles = composite_head(*args, part=width // 2, peaks=tile_peaks)
+        streamed = composite_head(*args, streamed=True, peaks=stream_peaks)
+        assert torch.equal(streamed[0], tiles[0]) and torch.equal(streamed[1], tiles[1])
+        assert torch.equal(stream_peaks, tile_peaks)
+    monkeypatch.setenv("VQFF_COMPOSITE_HEAD_KERNEL", "stream")
+    by_environment = composite_head(*args)
+    assert torch.equal(by_environment[0], streamed[0])
+    monkeypatch.setenv("VQFF_COMPOSITE_HEAD_KERNEL", "fast")
+    with pytest.raises(InputError, match="VQFF_COMPOSITE_HEAD_KERNEL='fast': give 'stream' or 'tiles'"):
+        composite_head(*args)
+
+
 @pytest.mark.parametrize(("width", "part"), [(32, 16), (16, None)])
 def test_weight_tiles_through_tensor_descriptors_give_the_pointer_loads_bits(monkeypatch, width, part):
     """The composite kernel's weight tiles loaded through tensor descriptors (TMA on a GPU; interpreted here) are the
@@ -424,14 +455,17 @@ def test_composite_head_kernel_on_cuda_at_lerf_sizes():
     sums, totals = _composite_tail_exact(x, weights, out_w, out_b, hidden[-1])
     half = [(w.half(), b.half()) for w, b in hidden]
     hopper = torch.cuda.get_device_capability()[0] >= 9  # weight tiles through tensor descriptors (TMA) there
-    for backend, descriptors in [("triton", False), ("torch", False)] + [("triton", True)] * hopper:
+    runs = [("triton", False, False), ("torch", False, False), ("triton", False, True)] + [
+        ("triton", True, False)
+    ] * hopper
+    for backend, descriptors, streamed in runs:
         peaks = torch.empty(3 * 1000, device="cuda")
         got_sums, got_totals = composite_head(
             pre.half(), group_bias, half, weights, gram.half(), gram_bias.half(), bias_sq, backend, peaks=peaks,
-            weight_descriptors=descriptors,
+            weight_descriptors=descriptors, streamed=streamed,
         )  # fmt: skip
         cosine = torch.nn.functional.cosine_similarity(got_sums.double(), sums, dim=-1)
-        assert float(cosine.min()) > 0.9999, (backend, descriptors)
+        assert float(cosine.min()) > 0.9999, (backend, descriptors, streamed)
         torch.testing.assert_close(got_totals.double(), totals, rtol=2e-3, atol=2e-3)
         assert bool((peaks > 0).all()) and bool(torch.isfinite(peaks).all())
 

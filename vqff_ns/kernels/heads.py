@@ -219,6 +219,7 @@ def composite_head(
     peaks: Float[Tensor, " G"] | None = None,
     part: int | None = None,
     weight_descriptors: bool | None = None,
+    streamed: bool | None = None,
 ) -> tuple[Float[Tensor, "G H"], Float[Tensor, " G"]]:
     """The CLIP composite from the first layer's products on (``VQFFLanguageField.clip_composite``): for
     ``pre`` = the first layer's per-sample products ``W_f f`` of R rays x K samples (rows ordered (ray, sample)),
@@ -237,6 +238,10 @@ def composite_head(
         blocks: as :func:`composite_tail`'s (default: ``VQFF_COMPOSITE_HEAD_BLOCKS`` if set, else
             :data:`COMPOSITE_BLOCKS`).
         part, weight_descriptors: as :func:`composite_tail`'s.
+        streamed: run ``heads_triton.composite_stream_kernel`` instead (the weight tiles in one pipelined loop,
+            half-width column blocks; ``part`` and ``weight_descriptors`` do not apply); None:
+            ``VQFF_COMPOSITE_HEAD_KERNEL=stream`` if set (opt-in: not yet timed on a GPU; widths of at least 32,
+            narrower heads take the tile kernel).
 
     Returns:
         sums [G R, H] and totals [G R] (group-major), float32.
@@ -266,10 +271,67 @@ def composite_head(
         return composite_head_reference(pre, group_bias, hidden, weights, gram, gram_bias, bias_sq, peaks)
     hidden_t = torch.stack([w for w, _ in hidden])
     hidden_bias = torch.stack([b for _, b in hidden])
+    if _head_streamed(streamed) and width >= 32:
+        return _composite_streamed(
+            pre, group_bias, hidden_t, hidden_bias, weights, gram, gram_bias, bias_sq, blocks, peaks
+        )
     return _composite(
         pre, group_bias, hidden_t, hidden_bias, len(hidden), weights, gram, gram_bias, bias_sq, groups, 0, blocks,
         "VQFF_COMPOSITE_HEAD_BLOCKS", peaks, part, weight_descriptors,
     )  # fmt: skip
+
+
+def _head_streamed(asked: bool | None) -> bool:
+    """``asked``, else ``VQFF_COMPOSITE_HEAD_KERNEL`` (``stream`` or ``tiles``, the default).
+
+    Raises:
+        InputError: another value of ``VQFF_COMPOSITE_HEAD_KERNEL``.
+    """
+    if asked is not None:
+        return bool(asked)
+    text = os.environ.get("VQFF_COMPOSITE_HEAD_KERNEL", "").strip().lower()
+    if text not in ("", "stream", "tiles"):
+        raise InputError(f"VQFF_COMPOSITE_HEAD_KERNEL={text!r}: give 'stream' or 'tiles'")
+    return text == "stream"
+
+
+def _composite_streamed(
+    pre: Tensor,
+    group_bias: Tensor,
+    hidden_t: Tensor,
+    hidden_bias: Tensor,
+    weights: Tensor,
+    gram: Tensor,
+    gram_bias: Tensor,
+    bias_sq: float | Tensor,
+    blocks: Sequence[tuple[int, int, int]] | None,
+    peaks: Tensor | None,
+) -> tuple[Tensor, Tensor]:
+    """Launches ``heads_triton.composite_stream_kernel`` over (ray blocks, groups) for :func:`composite_head`."""
+    from vqff_ns.kernels import heads_triton
+
+    num_rays, samples = weights.shape
+    groups, width = group_bias.shape
+    sums = torch.empty(groups * num_rays, width, dtype=torch.float32, device=pre.device)
+    totals = torch.empty(groups * num_rays, dtype=torch.float32, device=pre.device)
+    matrices = torch.cat([hidden_t, gram[None].to(hidden_t.dtype)]).contiguous()  # [layers + 1, H, H]
+    bias_sq = torch.as_tensor(bias_sq, dtype=torch.float32, device=pre.device).reshape(1)
+    kernel = compiled(heads_triton.composite_stream_kernel, pre.device)
+    pre, group_bias, weights = pre.contiguous(), group_bias.float().contiguous(), weights.float().contiguous()
+    hidden_bias, gram_bias = hidden_bias.contiguous(), gram_bias.contiguous()
+
+    def launch(block_rows: int, rays_per_block: int, block_rays: int, extra: dict) -> None:
+        kernel[(-(-num_rays // rays_per_block), groups)](
+            pre, group_bias, matrices, hidden_bias, gram_bias, weights, sums, totals,
+            totals if peaks is None else peaks, bias_sq, num_rays, width=width, samples=samples,
+            num_hidden=hidden_t.shape[0], rays_per_block=rays_per_block, block_rays=block_rays,
+            block_rows=block_rows, has_peaks=peaks is not None, stages=max(1, extra.get("num_stages", 1)), **extra,
+        )  # fmt: skip
+
+    if groups:
+        blocks = blocks or _blocks_from_environment("VQFF_COMPOSITE_HEAD_BLOCKS") or COMPOSITE_STREAM_BLOCKS
+        _launch_by_rays(launch, samples, pre.device, blocks)
+    return sums, totals
 
 
 def _column_part(width: int, part: int | None) -> int:
@@ -398,6 +460,10 @@ tile products (32 waits vs 2), and on an H200 that cost more than the spills (``
 COMPOSITE_BLOCKS: tuple[tuple[int, int, int], ...] = ((128, 8, 1), (64, 4, 1))
 """(rows, warps, stages) per program of the composite kernel on CUDA, tried in order: a configuration the GPU cannot
 take (:data:`_UNFIT_CONFIGURATION`) falls back to the next."""
+
+
+COMPOSITE_STREAM_BLOCKS: tuple[tuple[int, int, int], ...] = ((128, 8, 3), (128, 8, 2), (128, 8, 1), (64, 4, 1))
+"""(rows, warps, stages) of the streamed head kernel, tried in order; its stages are the weight tiles in flight."""
 
 
 COMPOSITE_WEIGHT_DESCRIPTORS = False
