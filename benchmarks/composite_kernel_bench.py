@@ -42,7 +42,7 @@ HEAD_RUNS = [  # (column block, launch configuration, weight tiles through tenso
 ]
 """composite_head's (column block, launch configuration, descriptors) runs timed; ``BEST_HEAD`` is the fastest
 configuration at the default column block and weight loads."""
-STREAM_RUNS = [(128, 8, 1), (128, 8, 2), (128, 8, 3), (64, 4, 3)]
+STREAM_RUNS = [(128, 8, 1), (128, 8, 2), (128, 8, 3), (128, 8, 4), (64, 4, 3)]
 """``composite_head(streamed=True)``'s launch configurations timed (rows, warps, stages: the weight tiles in flight)."""
 LAYERED_RUNS = [(64, False), (None, True), (64, True)]
 """The layered route's tail also timed with these (column block, weight tiles through tensor descriptors)."""

@@ -37,7 +37,7 @@ ROWS = [  # (part, block rows, warps, stages, num_hidden, has_group_bias, weight
     (256, 128, 8, 1, 1, False, True),
     (64, 128, 8, 1, 1, False, True),
 ]
-STREAM_ROWS = [(128, 8, 1), (128, 8, 2), (128, 8, 3), (64, 4, 3)]
+STREAM_ROWS = [(128, 8, 1), (128, 8, 2), (128, 8, 3), (128, 8, 4), (64, 4, 3)]
 """The streamed head kernel's (rows, warps, stages): its stages are the weight tiles in flight."""
 POINTERS_16 = ("x_ptr", "hidden_t_ptr", "hidden_bias_ptr", "gram_ptr", "gram_bias_ptr")
 WEIGHT_POINTERS = ("hidden_t_ptr", "gram_ptr")

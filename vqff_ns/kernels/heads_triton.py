@@ -168,7 +168,7 @@ def composite_stream_kernel(
     one loop over the [width / 2, width / 2] tiles of the stacked ``W^T`` of the hidden layers and ``G``
     (``matrices``: [num_hidden + 1, H, H]), four a matrix, so that Triton's pipeliner loads the next tiles
     (``stages``) while the tensor cores work on the current one; the activations are two column blocks, each
-    layer's output built in two more and swapped in after its last tile. The same products and sums as
+    layer's first output block held until its second is done, then both swapped in. The same products and sums as
     :func:`composite_kernel` at ``part = width / 2``."""
     group = tl.program_id(1).to(tl.int64)
     first_ray = tl.program_id(0).to(tl.int64) * rays_per_block
@@ -185,7 +185,7 @@ def composite_stream_kernel(
     h0 = tl.maximum(x0 + tl.load(group_bias_ptr + group * width + cols).to(tl.float32)[None, :], 0.0).to(dtype)
     h1 = tl.maximum(x1 + tl.load(group_bias_ptr + group * width + half + cols).to(tl.float32)[None, :], 0.0)
     h1 = h1.to(dtype)
-    next0, next1 = h0, h1
+    next0 = h0  # a layer's first output block, until its second is done
     acc = tl.full((block_rows, half), 0.0, tl.float32)
     squared = tl.full((block_rows,), 0.0, tl.float32)
     tile = cols[:, None] * width + cols[None, :]
@@ -199,10 +199,10 @@ def composite_stream_kernel(
             if matrix < num_hidden:
                 bias = tl.load(hidden_bias_ptr + matrix * width + j * half + cols).to(tl.float32)
                 out = tl.maximum(acc + bias[None, :], 0.0).to(dtype)
-                next0 = tl.where(j == 0, out, next0)
-                next1 = tl.where(j == 1, out, next1)
-                if j == 1:
-                    h0, h1 = next0, next1
+                if j == 0:
+                    next0 = out
+                else:
+                    h0, h1 = next0, out
             else:  # G: each column block of G h goes into the norms at once
                 gram_bias = tl.load(gram_bias_ptr + j * half + cols).to(tl.float32)
                 squared += tl.reduce(
