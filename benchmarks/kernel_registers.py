@@ -44,12 +44,17 @@ WEIGHT_POINTERS = ("hidden_t_ptr", "gram_ptr")
 POINTERS_32 = ("group_bias_ptr", "weights_ptr", "sums_ptr", "totals_ptr", "peaks_ptr", "bias_sq_ptr")
 
 
-def compile_row(row: tuple, arch: int, width: int, samples: int) -> dict:
+def compile_row(row: tuple, arch: int, width: int, samples: int, streamed: bool = False) -> dict:
+    """One row of :data:`ROWS` compiled (``streamed``: the head's streamed loop, for a row of :data:`STREAM_ROWS`
+    made a ROWS row: half-width blocks, 3 hidden layers, the bias first, pointer loads)."""
     import triton
     from triton.compiler import ASTSource
 
     from vqff_ns.kernels import heads_triton
 
+    if streamed:
+        block_rows, warps, stages = row
+        row = (width // 2, block_rows, warps, stages, 3, True, False)
     part, block_rows, warps, stages, num_hidden, group_bias, descriptors = row
     rays_per_block = block_rows // samples
     constants = {
@@ -63,6 +68,8 @@ def compile_row(row: tuple, arch: int, width: int, samples: int) -> dict:
         "has_group_bias": group_bias,
         "has_peaks": False,
         "weight_descriptors": descriptors,
+        "streamed": streamed,
+        "stages": stages,
     }
     signature = {name: "*fp16" for name in POINTERS_16} | {name: "*fp32" for name in POINTERS_32}
     if descriptors:  # [part, part] tiles of the weight matrices (the launcher's TensorDescriptors)
@@ -79,37 +86,7 @@ def compile_row(row: tuple, arch: int, width: int, samples: int) -> dict:
     entry = {"part": part, "rows": block_rows, "warps": warps, "stages": stages, "num_hidden": num_hidden}
     entry["weight_descriptors"] = descriptors
     entry["group_bias"] = group_bias
-    return entry | _compiled_report(source, arch, warps, stages)
-
-
-def compile_stream_row(row: tuple, arch: int, width: int, samples: int) -> dict:
-    """:func:`compile_row` for ``heads_triton.composite_stream_kernel`` (the head, 3 hidden layers): (rows, warps,
-    stages)."""
-    import triton
-    from triton.compiler import ASTSource
-
-    from vqff_ns.kernels import heads_triton
-
-    block_rows, warps, stages = row
-    rays_per_block = block_rows // samples
-    constants = {
-        "width": width,
-        "samples": samples,
-        "num_hidden": 3,
-        "rays_per_block": rays_per_block,
-        "block_rays": max(16, 1 << (rays_per_block - 1).bit_length()),
-        "block_rows": block_rows,
-        "has_peaks": False,
-        "stages": stages,
-    }
-    pointers_16 = ("x_ptr", "matrices_ptr", "hidden_bias_ptr", "gram_bias_ptr")
-    signature = {name: "*fp16" for name in pointers_16} | {name: "*fp32" for name in POINTERS_32}
-    signature |= {"num_rays": "i32"} | {name: "constexpr" for name in constants}
-    kernel_fn = triton.jit(heads_triton.composite_stream_kernel)
-    divisible = (*pointers_16, *POINTERS_32, "num_rays")
-    attrs = {(kernel_fn.arg_names.index(name),): [["tt.divisibility", 16]] for name in divisible}
-    source = ASTSource(fn=kernel_fn, signature=signature, constexprs=constants, attrs=attrs)
-    entry = {"kernel": "composite_stream_kernel", "rows": block_rows, "warps": warps, "stages": stages}
+    entry["streamed"] = streamed
     return entry | _compiled_report(source, arch, warps, stages)
 
 
@@ -164,7 +141,7 @@ def main() -> None:
         report["rows"].append(compile_row(row, args.arch, args.width, args.samples))
         print(json.dumps(report["rows"][-1]), flush=True)
     for row in STREAM_ROWS:
-        report["rows"].append(compile_stream_row(row, args.arch, args.width, args.samples))
+        report["rows"].append(compile_row(row, args.arch, args.width, args.samples, streamed=True))
         print(json.dumps(report["rows"][-1]), flush=True)
     if args.output is not None:
         args.output.parent.mkdir(parents=True, exist_ok=True)

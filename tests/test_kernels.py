@@ -288,6 +288,21 @@ def test_composite_tail_is_the_weighted_sum_of_unit_outputs(groups, rays, sample
         composite_tail(x, weights, gram, gram_bias, bias_sq, hidden, "torch", peaks=torch.zeros(groups * rays + 1))
 
 
+def _head_inputs(seed, groups, rays, samples, layers, width):
+    """composite_head's inputs, random: first-layer products, group biases, weights (zeros, one zero-weight ray), the
+    last layer (40 outputs) and the hidden layers (W^T, b)."""
+    g = torch.Generator().manual_seed(seed)
+    pre = torch.randn(rays * samples, width, generator=g)
+    group_bias = torch.randn(groups, width, generator=g)
+    weights = torch.rand(rays, samples, generator=g) * (torch.rand(rays, samples, generator=g) > 0.2)
+    weights[1] = 0.0
+    out_w, out_b = torch.randn(40, width, generator=g) / width**0.5, torch.randn(40, generator=g)
+    hidden = [
+        (torch.randn(width, width, generator=g) / width**0.5, torch.randn(width, generator=g)) for _ in range(layers)
+    ]
+    return pre, group_bias, weights, out_w, out_b, hidden
+
+
 @pytest.mark.parametrize(
     ("groups", "rays", "samples", "layers", "width", "part"),
     [(3, 11, 24, 2, 16, None), (2, 7, 5, 1, 32, 16), (1, 3, 130, 3, 64, 16)],
@@ -297,15 +312,9 @@ def test_composite_head_is_the_tail_after_the_first_layers(groups, rays, samples
     per group relu(pre + b_g), the hidden layers, then the tail; the peaks; rays not a multiple of a block's, more
     samples than a block's rows, zero-weight rays; float32 and half inputs; activations in 1, 2 and 4 column
     blocks (``part``)."""
-    g = torch.Generator().manual_seed(groups * 10 + samples)
-    pre = torch.randn(rays * samples, width, generator=g)
-    group_bias = torch.randn(groups, width, generator=g)
-    weights = torch.rand(rays, samples, generator=g) * (torch.rand(rays, samples, generator=g) > 0.2)
-    weights[1] = 0.0
-    out_w, out_b = torch.randn(40, width, generator=g) / width**0.5, torch.randn(40, generator=g)
-    hidden = [
-        (torch.randn(width, width, generator=g) / width**0.5, torch.randn(width, generator=g)) for _ in range(layers)
-    ]
+    pre, group_bias, weights, out_w, out_b, hidden = _head_inputs(
+        groups * 10 + samples, groups, rays, samples, layers, width
+    )
     gram, gram_bias, bias_sq = out_w.T @ out_w, 2 * out_w.T @ out_b, float(out_b.square().sum())
     x = (pre.double()[None] + group_bias.double()[:, None]).relu().view(-1, width)
     for w, b in hidden[:-1]:
@@ -338,18 +347,12 @@ def test_composite_head_is_the_tail_after_the_first_layers(groups, rays, samples
 
 @pytest.mark.parametrize(("groups", "rays", "samples", "layers", "width"), [(3, 11, 24, 2, 32), (1, 3, 130, 3, 64)])
 def test_the_streamed_head_kernel_gives_the_tile_kernels_bits(monkeypatch, groups, rays, samples, layers, width):
-    """composite_stream_kernel (interpreted) does the tile kernel's products at half-width column blocks in one
+    """The composite kernel's streamed loop (interpreted) does the tile kernel's products at half-width column blocks in one
     loop over the weight tiles: the same sums, totals and peaks, bit for bit; float32 and half inputs; chosen by
     ``streamed`` or VQFF_COMPOSITE_HEAD_KERNEL."""
-    g = torch.Generator().manual_seed(groups * 7 + samples)
-    pre = torch.randn(rays * samples, width, generator=g)
-    group_bias = torch.randn(groups, width, generator=g)
-    weights = torch.rand(rays, samples, generator=g) * (torch.rand(rays, samples, generator=g) > 0.2)
-    weights[1] = 0.0
-    out_w, out_b = torch.randn(40, width, generator=g) / width**0.5, torch.randn(40, generator=g)
-    hidden = [
-        (torch.randn(width, width, generator=g) / width**0.5, torch.randn(width, generator=g)) for _ in range(layers)
-    ]
+    pre, group_bias, weights, out_w, out_b, hidden = _head_inputs(
+        groups * 7 + samples, groups, rays, samples, layers, width
+    )
     gram, gram_bias, bias_sq = out_w.T @ out_w, 2 * out_w.T @ out_b, float(out_b.square().sum())
     for dtype in (torch.float32, torch.float16):
         cast = [(w.to(dtype), b.to(dtype)) for w, b in hidden]

@@ -238,7 +238,7 @@ def composite_head(
         blocks: as :func:`composite_tail`'s (default: ``VQFF_COMPOSITE_HEAD_BLOCKS`` if set, else
             :data:`COMPOSITE_BLOCKS`).
         part, weight_descriptors: as :func:`composite_tail`'s.
-        streamed: run ``heads_triton.composite_stream_kernel`` instead (the weight tiles in one pipelined loop,
+        streamed: run the composite kernel's streamed loop instead (the weight tiles in one pipelined loop,
             half-width column blocks; ``part`` and ``weight_descriptors`` do not apply); None:
             ``VQFF_COMPOSITE_HEAD_KERNEL=stream`` if set (opt-in: not yet timed on a GPU; widths of at least 32,
             narrower heads take the tile kernel).
@@ -271,13 +271,14 @@ def composite_head(
         return composite_head_reference(pre, group_bias, hidden, weights, gram, gram_bias, bias_sq, peaks)
     hidden_t = torch.stack([w for w, _ in hidden])
     hidden_bias = torch.stack([b for _, b in hidden])
-    if _head_streamed(streamed) and width >= 32:
-        return _composite_streamed(
-            pre, group_bias, hidden_t, hidden_bias, weights, gram, gram_bias, bias_sq, blocks, peaks
-        )
+    if _head_streamed(streamed) and width >= 32:  # G after the hidden layers, half-width blocks, pointer loads
+        hidden_t = torch.cat([hidden_t, gram[None].to(hidden_t.dtype)])
+        part, weight_descriptors, streamed = width // 2, False, True
+    else:
+        streamed = False
     return _composite(
         pre, group_bias, hidden_t, hidden_bias, len(hidden), weights, gram, gram_bias, bias_sq, groups, 0, blocks,
-        "VQFF_COMPOSITE_HEAD_BLOCKS", peaks, part, weight_descriptors,
+        "VQFF_COMPOSITE_HEAD_BLOCKS", peaks, part, weight_descriptors, streamed,
     )  # fmt: skip
 
 
@@ -293,45 +294,6 @@ def _head_streamed(asked: bool | None) -> bool:
     if text not in ("", "stream", "tiles"):
         raise InputError(f"VQFF_COMPOSITE_HEAD_KERNEL={text!r}: give 'stream' or 'tiles'")
     return text == "stream"
-
-
-def _composite_streamed(
-    pre: Tensor,
-    group_bias: Tensor,
-    hidden_t: Tensor,
-    hidden_bias: Tensor,
-    weights: Tensor,
-    gram: Tensor,
-    gram_bias: Tensor,
-    bias_sq: float | Tensor,
-    blocks: Sequence[tuple[int, int, int]] | None,
-    peaks: Tensor | None,
-) -> tuple[Tensor, Tensor]:
-    """Launches ``heads_triton.composite_stream_kernel`` over (ray blocks, groups) for :func:`composite_head`."""
-    from vqff_ns.kernels import heads_triton
-
-    num_rays, samples = weights.shape
-    groups, width = group_bias.shape
-    sums = torch.empty(groups * num_rays, width, dtype=torch.float32, device=pre.device)
-    totals = torch.empty(groups * num_rays, dtype=torch.float32, device=pre.device)
-    matrices = torch.cat([hidden_t, gram[None].to(hidden_t.dtype)]).contiguous()  # [layers + 1, H, H]
-    bias_sq = torch.as_tensor(bias_sq, dtype=torch.float32, device=pre.device).reshape(1)
-    kernel = compiled(heads_triton.composite_stream_kernel, pre.device)
-    pre, group_bias, weights = pre.contiguous(), group_bias.float().contiguous(), weights.float().contiguous()
-    hidden_bias, gram_bias = hidden_bias.contiguous(), gram_bias.contiguous()
-
-    def launch(block_rows: int, rays_per_block: int, block_rays: int, extra: dict) -> None:
-        kernel[(-(-num_rays // rays_per_block), groups)](
-            pre, group_bias, matrices, hidden_bias, gram_bias, weights, sums, totals,
-            totals if peaks is None else peaks, bias_sq, num_rays, width=width, samples=samples,
-            num_hidden=hidden_t.shape[0], rays_per_block=rays_per_block, block_rays=block_rays,
-            block_rows=block_rows, has_peaks=peaks is not None, stages=max(1, extra.get("num_stages", 1)), **extra,
-        )  # fmt: skip
-
-    if groups:
-        blocks = blocks or _blocks_from_environment("VQFF_COMPOSITE_HEAD_BLOCKS") or COMPOSITE_STREAM_BLOCKS
-        _launch_by_rays(launch, samples, pre.device, blocks)
-    return sums, totals
 
 
 def _column_part(width: int, part: int | None) -> int:
@@ -365,10 +327,12 @@ def _composite(
     peaks: Tensor | None,
     part: int,
     weight_descriptors: bool | None,
+    streamed: bool = False,
 ) -> tuple[Tensor, Tensor]:
     """Launches ``heads_triton.composite_kernel`` over (ray blocks, groups) for :func:`composite_tail` (each group's
     rows ``group_stride`` elements apart) and :func:`composite_head` (stride 0: the groups share ``x``, each adds its
-    ``group_bias`` before a ReLU); ``hidden_t`` / ``hidden_bias`` stack the ``num_hidden`` layers."""
+    ``group_bias`` before a ReLU); ``hidden_t`` / ``hidden_bias`` stack the ``num_hidden`` layers (``streamed``:
+    the kernel's streamed loop, ``G`` stacked after them, default configurations :data:`COMPOSITE_STREAM_BLOCKS`)."""
     from vqff_ns.kernels import heads_triton
 
     num_rays, samples = weights.shape
@@ -382,7 +346,7 @@ def _composite(
     weights = weights.float().contiguous()
     bias_sq = torch.as_tensor(bias_sq, dtype=torch.float32, device=x.device).reshape(1)
     kernel = compiled(heads_triton.composite_kernel, x.device)
-    descriptors = composite_weight_descriptors(x.device, weight_descriptors)
+    descriptors = not streamed and composite_weight_descriptors(x.device, weight_descriptors)
     hidden_w, gram_w = hidden_t, gram
     if descriptors:  # [part, part] tiles of the stacked hidden W^T [num_hidden H, H] and of G
         from triton.tools.tensor_descriptor import TensorDescriptor
@@ -396,10 +360,12 @@ def _composite(
             totals if peaks is None else peaks, bias_sq, num_rays, group_stride, width=width, part=part,
             samples=samples, num_hidden=num_hidden, rays_per_block=rays_per_block, block_rays=block_rays,
             block_rows=block_rows, has_group_bias=has_group_bias, has_peaks=peaks is not None,
-            weight_descriptors=descriptors, **extra,
+            weight_descriptors=descriptors, streamed=streamed, stages=max(1, extra.get("num_stages", 1)), **extra,
         )  # fmt: skip
 
     if groups:
+        if streamed:
+            blocks = blocks or _blocks_from_environment(variable) or COMPOSITE_STREAM_BLOCKS
         _launch_by_rays(launch, samples, x.device, blocks, variable)
     return sums, totals
 

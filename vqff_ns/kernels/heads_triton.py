@@ -59,6 +59,8 @@ def composite_kernel(
     has_group_bias: tl.constexpr,
     has_peaks: tl.constexpr,
     weight_descriptors: tl.constexpr = False,
+    streamed: tl.constexpr = False,
+    stages: tl.constexpr = 1,
 ):
     """Program (ray block, group): ``rays_per_block`` whole rays (``samples`` rows each) of the group's activations
     ``x`` (at ``x_ptr + group * group_stride``; 0: the groups share them), with ``has_group_bias`` the group's bias
@@ -72,7 +74,13 @@ def composite_kernel(
 
     With ``weight_descriptors`` the hidden layers' stacked ``W^T`` [num_hidden H, H] and ``G`` [H, H] come as tensor
     descriptors of [part, part] blocks (the launcher's ``TensorDescriptor``s): the tensor memory accelerator loads
-    their tiles straight into shared memory (Hopper and newer) instead of through registers."""
+    their tiles straight into shared memory (Hopper and newer) instead of through registers.
+
+    With ``streamed`` (the head: ``has_group_bias``, ``part = width / 2``, pointer loads) ``hidden_t`` stacks ``G``
+    after the hidden layers' ``W^T`` ([num_hidden + 1, H, H]; ``gram_ptr`` is not read) and the layers and the norms
+    run as one loop over their 4 (num_hidden + 1) tiles, so that Triton's pipeliner loads the next tiles (``stages``)
+    while the tensor cores work on the current one; each layer's first output block is held until its second is
+    done, then both are swapped in. The same products and sums as the tile loops."""
     group = tl.program_id(1).to(tl.int64)
     first_ray = tl.program_id(0).to(tl.int64) * rays_per_block
     local = tl.arange(0, block_rows)
@@ -92,35 +100,59 @@ def composite_kernel(
             x = tl.maximum(x, 0.0).to(dtype)
         h = h + (x,)
     blocks = cols[:, None] * width + cols[None, :]  # one [part, part] tile of a [width, width] matrix
-    for layer in range(num_hidden):  # a loop, not unrolled: the compiler keeps fewer tiles live
-        out = ()
-        for j in tl.static_range(parts):
+    if streamed:  # parts == 2
+        h0, h1 = h[0], h[1]
+        next0 = h0  # a layer's first output block, until its second is done
+        acc = tl.full((block_rows, part), 0.0, tl.float32)
+        squared = tl.full((block_rows,), 0.0, tl.float32)
+        for t in tl.range(0, 4 * (num_hidden + 1), num_stages=stages):
+            matrix = t // 4  # the hidden layers' W^T, then G
+            j = (t // 2) % 2  # the output's column block
+            k = t % 2  # the input's column block
+            tile = tl.load(hidden_t_ptr + (matrix * width + k * part) * width + j * part + blocks)
+            acc = tl.dot(tl.where(k == 0, h0, h1), tile, tl.where(k == 0, 0.0, acc))
+            if k == 1:
+                if matrix < num_hidden:
+                    bias = tl.load(hidden_bias_ptr + matrix * width + j * part + cols).to(tl.float32)
+                    layer_out = tl.maximum(acc + bias[None, :], 0.0).to(dtype)
+                    if j == 0:
+                        next0 = layer_out
+                    else:
+                        h0, h1 = next0, layer_out
+                else:  # G: each column block of G h goes into the norms at once
+                    gh = acc + tl.load(gram_bias_ptr + j * part + cols).to(tl.float32)[None, :]
+                    squared += tl.reduce(gh * tl.where(j == 0, h0, h1).to(tl.float32), 1, _sum_combine)
+        h = (h0, h1)
+    else:
+        for layer in range(num_hidden):  # a loop, not unrolled: the compiler keeps fewer tiles live
+            out = ()
+            for j in tl.static_range(parts):
+                for i in tl.static_range(parts):
+                    row = layer * width + i * part  # the tile's first row in the stacked [num_hidden H, H]
+                    if weight_descriptors:
+                        tile = hidden_t_ptr.load([row, j * part])
+                    else:
+                        tile = tl.load(hidden_t_ptr + row * width + j * part + blocks)
+                    if i == 0:
+                        a = tl.dot(h[0], tile)
+                    else:
+                        a = tl.dot(h[i], tile, a)
+                a += tl.load(hidden_bias_ptr + layer * width + j * part + cols).to(tl.float32)[None, :]
+                out = out + (tl.maximum(a, 0.0).to(dtype),)
+            h = out
+        squared = tl.full((block_rows,), 0.0, tl.float32)
+        for j in tl.static_range(parts):  # each column block of G h goes into the norms at once (is not held)
             for i in tl.static_range(parts):
-                row = layer * width + i * part  # the tile's first row in the stacked [num_hidden H, H]
                 if weight_descriptors:
-                    tile = hidden_t_ptr.load([row, j * part])
+                    tile = gram_ptr.load([i * part, j * part])
                 else:
-                    tile = tl.load(hidden_t_ptr + row * width + j * part + blocks)
+                    tile = tl.load(gram_ptr + i * part * width + j * part + blocks)
                 if i == 0:
-                    a = tl.dot(h[0], tile)
+                    gh = tl.dot(h[0], tile)
                 else:
-                    a = tl.dot(h[i], tile, a)
-            a += tl.load(hidden_bias_ptr + layer * width + j * part + cols).to(tl.float32)[None, :]
-            out = out + (tl.maximum(a, 0.0).to(dtype),)
-        h = out
-    squared = tl.full((block_rows,), 0.0, tl.float32)
-    for j in tl.static_range(parts):  # each column block of G h goes into the norms at once (is not held)
-        for i in tl.static_range(parts):
-            if weight_descriptors:
-                tile = gram_ptr.load([i * part, j * part])
-            else:
-                tile = tl.load(gram_ptr + i * part * width + j * part + blocks)
-            if i == 0:
-                gh = tl.dot(h[0], tile)
-            else:
-                gh = tl.dot(h[i], tile, gh)
-        gh += tl.load(gram_bias_ptr + j * part + cols).to(tl.float32)[None, :]
-        squared += tl.reduce(gh * h[j].to(tl.float32), 1, _sum_combine)
+                    gh = tl.dot(h[i], tile, gh)
+            gh += tl.load(gram_bias_ptr + j * part + cols).to(tl.float32)[None, :]
+            squared += tl.reduce(gh * h[j].to(tl.float32), 1, _sum_combine)
     norms = tl.sqrt(tl.maximum(squared + tl.load(bias_sq_ptr), 1e-24))
     sample = local - ray_of_row * samples
     w = tl.load(weights_ptr + ray * samples + sample, mask=valid, other=0.0).to(tl.float32)
@@ -138,90 +170,6 @@ def composite_kernel(
     for i in tl.static_range(parts):
         sums = tl.dot(mine_h, h[i])
         tl.store(sums_ptr + out[:, None] * width + i * part + cols[None, :], sums, mask=keep[:, None])
-    tl.store(totals_ptr + out, tl.reduce(mine, 1, _sum_combine), mask=keep)
-    if has_peaks:
-        tl.store(peaks_ptr + out, peak, mask=keep)
-
-
-def composite_stream_kernel(
-    x_ptr,
-    group_bias_ptr,
-    matrices_ptr,
-    hidden_bias_ptr,
-    gram_bias_ptr,
-    weights_ptr,
-    sums_ptr,
-    totals_ptr,
-    peaks_ptr,
-    bias_sq_ptr,
-    num_rays,
-    width: tl.constexpr,
-    samples: tl.constexpr,
-    num_hidden: tl.constexpr,
-    rays_per_block: tl.constexpr,
-    block_rays: tl.constexpr,
-    block_rows: tl.constexpr,
-    has_peaks: tl.constexpr,
-    stages: tl.constexpr,
-):
-    """:func:`composite_kernel`'s head (``has_group_bias``, groups sharing ``x``) with its weight tiles streamed:
-    one loop over the [width / 2, width / 2] tiles of the stacked ``W^T`` of the hidden layers and ``G``
-    (``matrices``: [num_hidden + 1, H, H]), four a matrix, so that Triton's pipeliner loads the next tiles
-    (``stages``) while the tensor cores work on the current one; the activations are two column blocks, each
-    layer's first output block held until its second is done, then both swapped in. The same products and sums as
-    :func:`composite_kernel` at ``part = width / 2``."""
-    group = tl.program_id(1).to(tl.int64)
-    first_ray = tl.program_id(0).to(tl.int64) * rays_per_block
-    local = tl.arange(0, block_rows)
-    ray_of_row = local // samples
-    ray = first_ray + ray_of_row
-    valid = (local < rays_per_block * samples) & (ray < num_rays)
-    rows = first_ray * samples + local
-    half: tl.constexpr = width // 2
-    cols = tl.arange(0, half)
-    dtype = x_ptr.dtype.element_ty
-    x0 = tl.load(x_ptr + rows[:, None] * width + cols[None, :], mask=valid[:, None], other=0.0).to(tl.float32)
-    x1 = tl.load(x_ptr + rows[:, None] * width + half + cols[None, :], mask=valid[:, None], other=0.0).to(tl.float32)
-    h0 = tl.maximum(x0 + tl.load(group_bias_ptr + group * width + cols).to(tl.float32)[None, :], 0.0).to(dtype)
-    h1 = tl.maximum(x1 + tl.load(group_bias_ptr + group * width + half + cols).to(tl.float32)[None, :], 0.0)
-    h1 = h1.to(dtype)
-    next0 = h0  # a layer's first output block, until its second is done
-    acc = tl.full((block_rows, half), 0.0, tl.float32)
-    squared = tl.full((block_rows,), 0.0, tl.float32)
-    tile = cols[:, None] * width + cols[None, :]
-    for t in tl.range(0, 4 * (num_hidden + 1), num_stages=stages):
-        matrix = t // 4
-        j = (t // 2) % 2  # the output's column block
-        k = t % 2  # the input's column block
-        w = tl.load(matrices_ptr + matrix * width * width + k * half * width + j * half + tile)
-        acc = tl.dot(tl.where(k == 0, h0, h1), w, tl.where(k == 0, 0.0, acc))
-        if k == 1:
-            if matrix < num_hidden:
-                bias = tl.load(hidden_bias_ptr + matrix * width + j * half + cols).to(tl.float32)
-                out = tl.maximum(acc + bias[None, :], 0.0).to(dtype)
-                if j == 0:
-                    next0 = out
-                else:
-                    h0, h1 = next0, out
-            else:  # G: each column block of G h goes into the norms at once
-                gram_bias = tl.load(gram_bias_ptr + j * half + cols).to(tl.float32)
-                squared += tl.reduce(
-                    (acc + gram_bias[None, :]) * tl.where(j == 0, h0, h1).to(tl.float32), 1, _sum_combine
-                )
-    norms = tl.sqrt(tl.maximum(squared + tl.load(bias_sq_ptr), 1e-24))
-    sample = local - ray_of_row * samples
-    w = tl.load(weights_ptr + ray * samples + sample, mask=valid, other=0.0).to(tl.float32)
-    a = tl.where(valid, w / norms, 0.0)
-    ray_ids = tl.arange(0, block_rays)
-    mine = tl.where(ray_of_row[None, :] == ray_ids[:, None], a[None, :], 0.0)
-    peak = tl.reduce(mine, 1, _elementwise_max)
-    mine = mine / tl.maximum(peak, 1e-30)[:, None]
-    mine_h = mine.to(dtype)
-    out_ray = first_ray + ray_ids
-    keep = (ray_ids < rays_per_block) & (out_ray < num_rays)
-    out = group * num_rays + out_ray
-    tl.store(sums_ptr + out[:, None] * width + cols[None, :], tl.dot(mine_h, h0), mask=keep[:, None])
-    tl.store(sums_ptr + out[:, None] * width + half + cols[None, :], tl.dot(mine_h, h1), mask=keep[:, None])
     tl.store(totals_ptr + out, tl.reduce(mine, 1, _sum_combine), mask=keep)
     if has_peaks:
         tl.store(peaks_ptr + out, peak, mask=keep)
