@@ -7,7 +7,8 @@
 - the whole head (the first layer's bias and ReLU per scale, 3 hidden layers, norms, weighted sums): the layered
   route ``clip_composite`` takes with ``kernel_layers="last"`` (cuBLAS matmuls, then composite_tail) against
   ``composite_head`` (every hidden layer in the kernel) at each launch configuration and column block
-  (``HEAD_RUNS``), with TFLOP/s and each one's min cosine to the layered route; the layered route also with the
+  (``HEAD_RUNS``: also 2 programs an SM, and the norms from the last layer's triangular factor), with TFLOP/s (of
+  the Gram route's products) and each one's min cosine to the layered route; the layered route also with the
   tail kernel in 64-column blocks (``part`` = 64: no spills, but a wait for each tile product) and with its weight
   tiles through tensor descriptors (``LAYERED_RUNS``; TMA loads into shared memory, as some ``HEAD_RUNS`` do).
 
@@ -26,24 +27,33 @@ from pathlib import Path
 
 import torch
 
-from vqff_ns.kernels.heads import COMPOSITE_PART, composite_head, composite_tail, gram_quadratic_form
+from vqff_ns.kernels.heads import (
+    COMPOSITE_PART,
+    composite_head,
+    composite_tail,
+    gram_quadratic_form,
+    last_layer_factor,
+)
 
 CONFIGS = [(128, 8, 2), (128, 8, 1), (128, 4, 2), (64, 4, 2), (64, 8, 2), (64, 4, 3), (32, 4, 2)]
-HEAD_RUNS = [  # (column block, launch configuration, weight tiles through tensor descriptors)
-    (COMPOSITE_PART, (128, 8, 1), False),
-    (COMPOSITE_PART, (64, 4, 1), False),
-    (64, (128, 8, 1), False),
-    (64, (256, 16, 1), False),
-    (128, (128, 8, 1), False),
-    (COMPOSITE_PART, (128, 8, 1), True),
-    (128, (128, 8, 1), True),
-    (64, (128, 8, 1), True),
-    (64, (128, 8, 2), True),
+HEAD_RUNS = [  # (column block, launch configuration, weight tiles through tensor descriptors, triangular factor)
+    (COMPOSITE_PART, (128, 8, 1), False, False),
+    (128, (128, 8, 1), False, False),
+    (128, (128, 8, 1), False, True),
+    (64, (128, 8, 1), False, False),
+    (64, (128, 8, 1), False, True),
+    (128, (64, 4, 1), False, False),
+    (128, (64, 4, 1), False, True),
+    (64, (64, 4, 1), False, False),
+    (64, (64, 4, 1), False, True),
+    (COMPOSITE_PART, (128, 8, 1), True, False),
+    (128, (64, 4, 1), True, True),
+    (64, (64, 4, 1), True, True),
 ]
-"""composite_head's (column block, launch configuration, descriptors) runs timed; ``BEST_HEAD`` is the fastest
-configuration at the default column block and weight loads."""
-STREAM_RUNS = [(128, 8, 1), (128, 8, 2), (128, 8, 3), (128, 8, 4), (64, 4, 3)]
-"""``composite_head(streamed=True)``'s launch configurations timed (rows, warps, stages: the weight tiles in flight)."""
+"""composite_head's (column block, launch configuration, descriptors, factor) runs timed: 128 rows on 8 warps (one
+program an SM) and 64 rows on 4 warps (two an SM at 128 or 64 columns: ``kernel_registers.py``), the norms from the
+Gram matrix or from the last layer's triangular factor (``last_layer_factor``: R^T's zero blocks skipped);
+``BEST_HEAD`` is the fastest configuration at the default column block, weight loads and norms."""
 LAYERED_RUNS = [(64, False), (None, True), (64, True)]
 """The layered route's tail also timed with these (column block, weight tiles through tensor descriptors)."""
 
@@ -136,13 +146,14 @@ def main() -> None:
     tail_blocks = [best[0]] if best is not None else None
     if best is not None:
         print("BEST=" + ",".join(map(str, best[0])), flush=True)
-    best_head = bench_head(args, report, tail_blocks, gram, gram_bias, bias_sq)
+    factor = last_layer_factor(out_w, out_b, torch.half)
+    best_head = bench_head(args, report, tail_blocks, gram, gram_bias, bias_sq, factor)
     args.output.write_text(json.dumps(report, indent=2))
     if best_head is not None:
         print("BEST_HEAD=" + ",".join(map(str, best_head)))
 
 
-def bench_head(args, report: dict, tail_blocks, gram, gram_bias, bias_sq):
+def bench_head(args, report: dict, tail_blocks, gram, gram_bias, bias_sq, factor):
     """The whole head both ways (see the module's docstring); returns the fastest composite_head configuration."""
     g = torch.Generator(device="cuda").manual_seed(1)
     dev, w, rays, samples = "cuda", args.width, args.rays, args.samples
@@ -172,11 +183,11 @@ def bench_head(args, report: dict, tail_blocks, gram, gram_bias, bias_sq):
             weight_descriptors=descriptors,
         )  # fmt: skip
 
-    def fused(config, part, descriptors, streamed=False):
+    def fused(config, part, descriptors, factored=False):
         pre = features @ first_t
         return composite_head(
             pre, group_bias, hidden, weights, gram, gram_bias, bias_sq, "triton", blocks=[config], part=part,
-            weight_descriptors=descriptors, streamed=streamed,
+            weight_descriptors=descriptors, factor=factor if factored else None,
         )  # fmt: skip
 
     def to_layered(sums) -> float:
@@ -201,14 +212,13 @@ def bench_head(args, report: dict, tail_blocks, gram, gram_bias, bias_sq):
         entry = {"route": "layered", "tail_part": part, "weight_descriptors": descriptors}
         runs.append(timed(entry, lambda p=part, d=descriptors: layered(p, d)))
     best = None
-    for part, config, descriptors in HEAD_RUNS:
+    for part, config, descriptors, factored in HEAD_RUNS:
         entry = {"route": "composite_head", "config": config, "part": part, "weight_descriptors": descriptors}
-        runs.append(timed(entry, lambda c=config, p=part, d=descriptors: fused(c, p, d)))
-        if part == COMPOSITE_PART and not descriptors and "ms" in entry and (best is None or entry["ms"] < best[1]):
+        entry["factored"] = factored
+        runs.append(timed(entry, lambda c=config, p=part, d=descriptors, f=factored: fused(c, p, d, f)))
+        default = part == COMPOSITE_PART and not descriptors and not factored
+        if default and "ms" in entry and (best is None or entry["ms"] < best[1]):
             best = (config, entry["ms"])
-    for config in STREAM_RUNS:
-        entry = {"route": "composite_head streamed", "config": config}
-        runs.append(timed(entry, lambda c=config: fused(c, None, False, streamed=True)))
     report["head"] = {"flop_per_pass": flop, "runs": runs}
     return None if best is None else best[0]
 

@@ -30,9 +30,10 @@
 #   bash benchmarks/gpu_session.sh speed-split # issue 25 (~6 min): the split's gpu tests, benchmarks/split_bench.py
 #                                              # (torch vs the segment kernels), a time-boxed run, its exports
 #                                              # (lossless, paper) with the defaults. SESSION_S (420), SPLIT_EXPORT_PATHS
-#   bash benchmarks/gpu_session.sh speed-stream # issue 25 (~8 min): the streamed head kernel (VQFF_COMPOSITE_HEAD_KERNEL
-#                                              # =stream) against the tile kernel: gpu tests, head bench, render +
-#                                              # guard, lossless exports (SESSION_S, 540)
+#   bash benchmarks/gpu_session.sh speed-norms # issue 25 (~8 min): the CLIP head kernel at 2 programs an SM and with
+#                                              # the triangular factor's norms: gpu tests, head bench, render + guard
+#                                              # and lossless exports with the defaults and the bench's fastest
+#                                              # (SESSION_S, 540)
 #   bash benchmarks/gpu_session.sh speed-export # issue 25 (~6 min): GPU clocks logged, a time-boxed run, its render
 #                                              # one view vs 40 back to back, the lossless export with 16 / 4 / 1
 #                                              # superpixel threads, EXPANDABLE_PRESETS with expandable
@@ -46,7 +47,7 @@ set -uo pipefail
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-bench_out}
 mkdir -p "$OUT"
-stage=${1:?usage: gpu_session.sh speed-stream|speed-export|speed-split|speed-head|lerf|lerf-export|lerf-profile|langsplat|lifting|eval|tests|lossless|grounding|finish|speed}
+stage=${1:?usage: gpu_session.sh speed-norms|speed-export|speed-split|speed-head|lerf|lerf-export|lerf-profile|langsplat|lifting|eval|tests|lossless|grounding|finish|speed}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/machine.txt"
 lscpu | grep -m1 'Model name' | tee -a "$OUT/machine.txt"
 python3 -c "import torch; print('torch', torch.__version__)" | tee -a "$OUT/machine.txt"
@@ -150,25 +151,40 @@ speed-head)
         2>"$OUT/lerf_profile.log" | tail -14
     (cd "$OUT" && tar cf logs.tar ./*.log && rm -f ./*.log)
     ;;
-speed-stream)
-    # Issue 25, session 17's prepared kernel (~8 min): the composite gpu tests (the streamed head kernel compiled
-    # against the float64 definition), the head bench (the streamed kernel's configurations beside the tile kernel's),
-    # a time-boxed run, its render (timing, 20 views back to back, guard) with the tile kernel and with the streamed
-    # one, then the lossless export twice with each (the first of a process is its warm-up).
+speed-norms)
+    # Issue 25, session 18 (~8 min): the composite gpu tests (the triangular factor's norms compiled against the
+    # float64 definition), the head bench (128 rows on 8 warps vs 64 rows on 4 warps - two programs an SM -, the Gram
+    # matrix's norms vs the last layer's triangular factor), a time-boxed run, then its render (timing, 20 views back
+    # to back, guard) and the lossless export twice (the first of a process is its warm-up) with the defaults and
+    # with the bench's fastest pointer-load configuration (VQFF_COMPOSITE_PART / _HEAD_BLOCKS / _NORMS).
     start_deadline "${SESSION_S:-540}"
     timeout "$(left 60)" python3 -m pytest -q -p no:cacheprovider tests/test_kernels.py -m gpu -k composite \
         >"$OUT/kernel_tests.log" 2>&1; tail -1 "$OUT/kernel_tests.log"
     timeout "$(left 110)" python3 benchmarks/composite_kernel_bench.py --head-only \
         --output "$OUT/composite_kernel_bench.json" 2>"$OUT/composite_bench.log" | cut -c1-220
+    best=$(python3 -c "
+import json
+runs = [r for r in json.load(open('$OUT/composite_kernel_bench.json'))['head']['runs']
+        if r.get('route') == 'composite_head' and 'ms' in r and not r['weight_descriptors']]
+r = min(runs, key=lambda r: r['ms'])
+print(r['part'], ','.join(map(str, r['config'])), 'factor' if r.get('factored') else 'gram')
+" 2>/dev/null)
+    echo "fastest head run: ${best:-none}"
     timeboxed_lerf_run
-    for kernel in tiles stream; do
-        [ -n "$cfg" ] && VQFF_COMPOSITE_HEAD_KERNEL=$kernel timeout "$(left 70)" python3 benchmarks/lerf_render_profile.py \
+    for variant in default candidate; do
+        if [ "$variant" = candidate ]; then
+            [ -n "$best" ] || break
+            read -r part config norms <<<"$best"
+            export VQFF_COMPOSITE_PART=$part VQFF_COMPOSITE_HEAD_BLOCKS="$config;128,8,1;64,4,1" VQFF_COMPOSITE_NORMS=$norms
+        fi
+        [ -n "$cfg" ] && timeout "$(left 70)" python3 benchmarks/lerf_render_profile.py \
             --load-config "$cfg" --paths fused_all_layers --skip stages profile --views 4 --sequence 20 \
-            --output "$OUT/lerf_render_$kernel.json" 2>"$OUT/lerf_render_$kernel.log" | tail -4
-        [ -n "$cfg" ] && VQFF_COMPOSITE_HEAD_KERNEL=$kernel timeout "$(left 90)" python3 benchmarks/export_benchmark.py \
+            --output "$OUT/lerf_render_$variant.json" 2>"$OUT/lerf_render_$variant.log" | tail -4
+        [ -n "$cfg" ] && timeout "$(left 90)" python3 benchmarks/export_benchmark.py \
             --load-config "$cfg" --downscale 1 --render-frames 1 --repeats 1 --presets lossless lossless \
-            --work-dir /tmp/export_$kernel --output "$OUT/export_$kernel.json" --quiet 2>"$OUT/export_$kernel.log" | head -6
+            --work-dir /tmp/export_$variant --output "$OUT/export_$variant.json" --quiet 2>"$OUT/export_$variant.log" | head -6
     done
+    unset VQFF_COMPOSITE_PART VQFF_COMPOSITE_HEAD_BLOCKS VQFF_COMPOSITE_NORMS
     (cd "$OUT" && tar cf logs.tar ./*.log && rm -f ./*.log)
     ;;
 speed-split)

@@ -10,8 +10,10 @@ the Triton release the GPU machines have (install it elsewhere and put it first 
 
 Each row is (column block, rows, warps, stages, hidden layers in the kernel, the scale's bias first, weight tiles
 through tensor descriptors): the head (``composite_head``, 3 hidden layers, bias first) and the tail
-(``composite_tail``, the last hidden layer) at vqff-lerf's width 256 and 24 samples a ray; then the streamed head
-kernel (``composite_head(streamed=True)``) per (rows, warps, stages). About 5-30 s a row on a laptop CPU.
+(``composite_tail``, the last hidden layer) at vqff-lerf's width 256 and 24 samples a ray; then rows with the norms
+from the last layer's triangular factor (``factored``: R^T's zero blocks skipped). Each row says how many programs
+fit one SM by registers and shared memory (two 4-warp programs a Hopper SM overlap each other's loads and products).
+About 5-30 s a row on a laptop CPU.
 """
 
 from __future__ import annotations
@@ -28,6 +30,8 @@ ROWS = [  # (part, block rows, warps, stages, num_hidden, has_group_bias, weight
     (256, 128, 8, 1, 3, True, False),
     (64, 128, 8, 1, 3, True, False),
     (256, 64, 4, 1, 3, True, False),
+    (128, 64, 4, 1, 3, True, False),
+    (64, 64, 4, 1, 3, True, False),
     (64, 256, 16, 1, 3, True, False),
     (256, 128, 8, 1, 1, False, False),
     (64, 128, 8, 1, 1, False, False),
@@ -37,24 +41,28 @@ ROWS = [  # (part, block rows, warps, stages, num_hidden, has_group_bias, weight
     (256, 128, 8, 1, 1, False, True),
     (64, 128, 8, 1, 1, False, True),
 ]
-STREAM_ROWS = [(128, 8, 1), (128, 8, 2), (128, 8, 3), (128, 8, 4), (64, 4, 3)]
-"""The streamed head kernel's (rows, warps, stages): its stages are the weight tiles in flight."""
+FACTORED_ROWS = [
+    (128, 128, 8, 1, 3, True, False),
+    (64, 128, 8, 1, 3, True, False),
+    (128, 64, 4, 1, 3, True, False),
+    (64, 64, 4, 1, 3, True, False),
+    (128, 128, 8, 1, 1, False, False),
+]
+"""Rows of :data:`ROWS`' form compiled with ``factored`` (the norms from the last layer's triangular factor)."""
+SM90_REGISTERS, SM90_SHARED = 65536, 227 * 1024
+"""A Hopper SM's register file (32-bit registers) and the shared memory a program may take."""
 POINTERS_16 = ("x_ptr", "hidden_t_ptr", "hidden_bias_ptr", "gram_ptr", "gram_bias_ptr")
 WEIGHT_POINTERS = ("hidden_t_ptr", "gram_ptr")
 POINTERS_32 = ("group_bias_ptr", "weights_ptr", "sums_ptr", "totals_ptr", "peaks_ptr", "bias_sq_ptr")
 
 
-def compile_row(row: tuple, arch: int, width: int, samples: int, streamed: bool = False) -> dict:
-    """One row of :data:`ROWS` compiled (``streamed``: the head's streamed loop, for a row of :data:`STREAM_ROWS`
-    made a ROWS row: half-width blocks, 3 hidden layers, the bias first, pointer loads)."""
+def compile_row(row: tuple, arch: int, width: int, samples: int, factored: bool = False) -> dict:
+    """One row of :data:`ROWS` (or, ``factored``, of :data:`FACTORED_ROWS`) compiled."""
     import triton
     from triton.compiler import ASTSource
 
     from vqff_ns.kernels import heads_triton
 
-    if streamed:
-        block_rows, warps, stages = row
-        row = (width // 2, block_rows, warps, stages, 3, True, False)
     part, block_rows, warps, stages, num_hidden, group_bias, descriptors = row
     rays_per_block = block_rows // samples
     constants = {
@@ -68,8 +76,7 @@ def compile_row(row: tuple, arch: int, width: int, samples: int, streamed: bool 
         "has_group_bias": group_bias,
         "has_peaks": False,
         "weight_descriptors": descriptors,
-        "streamed": streamed,
-        "stages": stages,
+        "factored": factored,
     }
     signature = {name: "*fp16" for name in POINTERS_16} | {name: "*fp32" for name in POINTERS_32}
     if descriptors:  # [part, part] tiles of the weight matrices (the launcher's TensorDescriptors)
@@ -86,7 +93,7 @@ def compile_row(row: tuple, arch: int, width: int, samples: int, streamed: bool 
     entry = {"part": part, "rows": block_rows, "warps": warps, "stages": stages, "num_hidden": num_hidden}
     entry["weight_descriptors"] = descriptors
     entry["group_bias"] = group_bias
-    entry["streamed"] = streamed
+    entry["factored"] = factored
     return entry | _compiled_report(source, arch, warps, stages)
 
 
@@ -116,8 +123,12 @@ def _compiled_report(source, arch: int, warps: int, stages: int) -> dict:
         ).stderr
     spills = re.search(r"(\d+) bytes spill stores, (\d+) bytes spill loads", info)
     registers = re.search(r"Used (\d+) registers", info)
+    per_warp = -(-int(registers.group(1)) * 32 // 256) * 256 if registers else None  # allocated per warp, by 256
     return {
         "registers": int(registers.group(1)) if registers else None,
+        "programs_per_sm": None
+        if per_warp is None
+        else min(SM90_REGISTERS // (per_warp * warps), SM90_SHARED // max(kernel.metadata.shared, 1)),
         "spill_store_bytes": int(spills.group(1)) if spills else None,
         "spill_load_bytes": int(spills.group(2)) if spills else None,
         "shared_bytes": kernel.metadata.shared,
@@ -140,8 +151,8 @@ def main() -> None:
     for row in ROWS:
         report["rows"].append(compile_row(row, args.arch, args.width, args.samples))
         print(json.dumps(report["rows"][-1]), flush=True)
-    for row in STREAM_ROWS:
-        report["rows"].append(compile_row(row, args.arch, args.width, args.samples, streamed=True))
+    for row in FACTORED_ROWS:
+        report["rows"].append(compile_row(row, args.arch, args.width, args.samples, factored=True))
         print(json.dumps(report["rows"][-1]), flush=True)
     if args.output is not None:
         args.output.parent.mkdir(parents=True, exist_ok=True)

@@ -17,7 +17,7 @@ from vqff_ns.errors import DependencyError, InputError
 from vqff_ns.fields.hash_encoding import KernelHashEncoding, use_kernel_hash_encodings
 from vqff_ns.kernels import launch
 from vqff_ns.kernels.hashgrid import hash_grid_encode, hash_grid_reference
-from vqff_ns.kernels.heads import composite_head, composite_tail, gram_quadratic_form
+from vqff_ns.kernels.heads import composite_head, composite_tail, gram_quadratic_form, last_layer_factor
 
 GRIDS = [  # (levels, min_res, max_res, log2 table size, features): LERF's language grid, nerfacto's, odd ones
     (12, 16, 128, 10, 8),
@@ -215,12 +215,16 @@ def test_gram_quadratic_form_is_the_squared_norm_of_the_last_layer(width):
 
 
 @pytest.mark.parametrize("kernel_layers", ["all", "last"])
-def test_clip_composite_with_the_triton_norms_equals_the_torch_one(kernel_layers):
+def test_clip_composite_with_the_triton_norms_equals_the_torch_one(monkeypatch, kernel_layers):
+    """Both norms of the kernel (the Gram matrix's, and with VQFF_COMPOSITE_NORMS=factor the last layer's triangular
+    factor, made once per version of the layer's weights) give the torch route's render."""
     import sys
     from pathlib import Path
 
     sys.path.insert(0, str(Path(__file__).parent))
     from test_lerf_model import tiny_model
+
+    from vqff_ns.fields.lerf_field import VQFFLanguageField
 
     field = tiny_model().language_field
     features, weights = torch.randn(13, 6, field.feature_dim), torch.rand(13, 6)
@@ -229,6 +233,33 @@ def test_clip_composite_with_the_triton_norms_equals_the_torch_one(kernel_layers
         expected = field.clip_composite(features, weights, scales, kernel_backend="torch", kernel_layers=kernel_layers)
         got = field.clip_composite(features, weights, scales, kernel_backend="triton", kernel_layers=kernel_layers)
     torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
+    # A head with as many outputs as its width at least (LERF's: 512 of 256), so that the factor applies.
+    torch.manual_seed(0)
+    field = VQFFLanguageField(
+        torch.tensor([[-1.0] * 3, [1.0] * 3]), clip_dim=48, grid_levels=(2,), grid_resolutions=((4, 8),),
+        grid_log2_hashmap_sizes=(8,), features_per_level=2, clip_hidden_dim=32, clip_num_hidden_layers=3,
+    )  # fmt: skip
+    features = torch.randn(13, 6, field.feature_dim)
+    last = field._plain_layers(field.clip_head)[-1]
+    assert last.out_features >= last.in_features
+    with torch.no_grad():
+        expected = field.clip_composite(features, weights, scales, kernel_backend="torch", kernel_layers=kernel_layers)
+        got = field.clip_composite(features, weights, scales, kernel_backend="triton", kernel_layers=kernel_layers)
+        torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
+        assert field._last_layer_factor is None
+        monkeypatch.setenv("VQFF_COMPOSITE_NORMS", "factor")
+        factored = field.clip_composite(features, weights, scales, kernel_backend="triton", kernel_layers=kernel_layers)
+        torch.testing.assert_close(factored, expected, rtol=1e-5, atol=1e-6)
+        made = field._last_layer_factor[1]
+        field.clip_composite(features, weights, scales, kernel_backend="triton", kernel_layers=kernel_layers)
+        assert field._last_layer_factor[1] is made  # once per version of the weights
+        last.weight.mul_(2.0)
+        field.clip_composite(features, weights, scales, kernel_backend="triton", kernel_layers=kernel_layers)
+        assert field._last_layer_factor[1] is not made
+        torch.testing.assert_close(field._last_layer_factor[1][0].float(), made[0].float() * 2.0, rtol=1e-5, atol=1e-6)
+        monkeypatch.setenv("VQFF_COMPOSITE_NORMS", "qr")
+        with pytest.raises(InputError, match="VQFF_COMPOSITE_NORMS='qr': give 'gram' or 'factor'"):
+            field.clip_composite(features, weights, scales, kernel_backend="triton", kernel_layers=kernel_layers)
 
 
 def _composite_tail_exact(x, weights, out_w, out_b, hidden):
@@ -243,6 +274,22 @@ def _composite_tail_exact(x, weights, out_w, out_b, hidden):
     return (a[..., None] * h.view(-1, k, h.shape[1])).sum(1), a.sum(-1)
 
 
+def test_the_last_layers_triangular_factor_gives_its_output_norms():
+    """|W h + c|^2 = |R h + d|^2 + e for last_layer_factor's (R^T, d, e) in float64: R^T lower triangular, e >= 0
+    (c with a part outside W's columns, and c inside them: e = 0); a layer with fewer outputs than inputs refused."""
+    g = torch.Generator().manual_seed(3)
+    w, h = torch.randn(72, 32, generator=g), torch.randn(50, 32, generator=g)
+    for c in (torch.randn(72, generator=g), w @ torch.randn(32, generator=g)):
+        factor_t, d, residual = last_layer_factor(w, c, torch.float64)
+        assert torch.equal(factor_t, factor_t.tril()) and float(residual) >= 0.0
+        exact = (h.double() @ w.double().T + c.double()).square().sum(-1)
+        factored = (h.double() @ factor_t + d.double()).square().sum(-1) + residual.double()
+        torch.testing.assert_close(factored, exact, rtol=1e-6, atol=1e-4)  # d and e are float32
+    assert float(residual) < 1e-3  # c = W v: nothing outside W's columns
+    with pytest.raises(InputError, match=r"O >= H"):
+        last_layer_factor(w.T, torch.zeros(32), torch.float32)
+
+
 @pytest.mark.parametrize(
     ("groups", "rays", "samples", "width", "part"), [(3, 11, 24, 32, 16), (2, 7, 5, 16, None), (1, 3, 130, 64, 16)]
 )
@@ -255,33 +302,38 @@ def test_composite_tail_is_the_weighted_sum_of_unit_outputs(groups, rays, sample
     x = torch.randn(groups * rays * samples, width, generator=g).relu()
     weights = torch.rand(rays, samples, generator=g) * (torch.rand(rays, samples, generator=g) > 0.2)
     weights[1] = 0.0
-    out_w, out_b = torch.randn(40, width, generator=g) / width**0.5, torch.randn(40, generator=g)
+    out_w, out_b = torch.randn(72, width, generator=g) / width**0.5, torch.randn(72, generator=g)
     hidden = (
         (torch.randn(width, width, generator=g) / width**0.5, torch.randn(width, generator=g)) if with_hidden else None
     )
     gram, gram_bias, bias_sq = out_w.T @ out_w, 2 * out_w.T @ out_b, float(out_b.square().sum())
+    factor = last_layer_factor(out_w, out_b, torch.float32)
     sums, totals = _composite_tail_exact(x, weights, out_w, out_b, hidden)
     h = x.double() if hidden is None else (x.double() @ hidden[0].double() + hidden[1].double()).relu()
     norms = (h @ out_w.double().T + out_b.double()).norm(dim=-1).view(-1, samples)
     peaks = (weights.double().repeat(groups, 1) / norms).amax(dim=-1)  # each ray's largest w / |o|
-    for backend in ("triton", "torch"):
+    for backend, factored in (("triton", None), ("triton", factor), ("torch", None), ("torch", factor)):
         got_peaks = torch.full((groups * rays,), -1.0)
         got_sums, got_totals = composite_tail(
-            x, weights, gram, gram_bias, bias_sq, hidden, backend, peaks=got_peaks, part=part
+            x, weights, gram, gram_bias, bias_sq, hidden, backend, peaks=got_peaks, part=part, factor=factored
         )
         assert got_sums.dtype == got_totals.dtype == torch.float32
         torch.testing.assert_close(got_sums.double(), sums, rtol=1e-4, atol=1e-4)
         torch.testing.assert_close(got_totals.double(), totals, rtol=1e-5, atol=1e-5)
         torch.testing.assert_close(got_peaks.double(), peaks, rtol=1e-5, atol=1e-7)
-        unrequested = composite_tail(x, weights, gram, gram_bias, bias_sq, hidden, backend, part=part)
+        unrequested = composite_tail(x, weights, gram, gram_bias, bias_sq, hidden, backend, part=part, factor=factored)
         assert torch.equal(unrequested[0], got_sums) and torch.equal(unrequested[1], got_totals)
     assert torch.equal(got_totals.view(groups, rays)[:, 1], torch.zeros(groups))
     half = tuple(t.half() for t in hidden) if hidden is not None else None
-    got_sums, got_totals = composite_tail(
-        x.half(), weights, gram.half(), gram_bias.half(), bias_sq, half, "triton", part=part
-    )
+    half_factor = last_layer_factor(out_w, out_b, torch.float16)
     scale = sums.abs().amax()
-    torch.testing.assert_close(got_sums.double() / scale, sums / scale, rtol=0, atol=2e-2)
+    for factored in (None, half_factor):
+        got_sums, got_totals = composite_tail(
+            x.half(), weights, gram.half(), gram_bias.half(), bias_sq, half, "triton", part=part, factor=factored
+        )
+        torch.testing.assert_close(got_sums.double() / scale, sums / scale, rtol=0, atol=2e-2)
+    with pytest.raises(InputError, match=r"factor takes last_layer_factor's"):
+        composite_tail(x, weights, gram, gram_bias, bias_sq, hidden, "triton", factor=half_factor)
     with pytest.raises(InputError, match=r"takes x \[G R K, H\]"):
         composite_tail(x[:-1], weights, gram, gram_bias, bias_sq, hidden, "triton")
     with pytest.raises(InputError, match=r"peaks \[\d+\] torch.float32 \(want \[G R\] float32\)"):
@@ -296,7 +348,7 @@ def _head_inputs(seed, groups, rays, samples, layers, width):
     group_bias = torch.randn(groups, width, generator=g)
     weights = torch.rand(rays, samples, generator=g) * (torch.rand(rays, samples, generator=g) > 0.2)
     weights[1] = 0.0
-    out_w, out_b = torch.randn(40, width, generator=g) / width**0.5, torch.randn(40, generator=g)
+    out_w, out_b = torch.randn(72, width, generator=g) / width**0.5, torch.randn(72, generator=g)
     hidden = [
         (torch.randn(width, width, generator=g) / width**0.5, torch.randn(width, generator=g)) for _ in range(layers)
     ]
@@ -320,11 +372,13 @@ def test_composite_head_is_the_tail_after_the_first_layers(groups, rays, samples
     for w, b in hidden[:-1]:
         x = (x @ w.double() + b.double()).relu()
     sums, totals = _composite_tail_exact(x, weights, out_w, out_b, hidden[-1])
-    for backend in ("triton", "torch"):
+    factor = last_layer_factor(out_w, out_b, torch.float32)
+    for backend, factored in (("triton", None), ("triton", factor), ("torch", None)):
         peaks = torch.empty(groups * rays)
         got_sums, got_totals = composite_head(
-            pre, group_bias, hidden, weights, gram, gram_bias, bias_sq, backend, peaks=peaks, part=part
-        )
+            pre, group_bias, hidden, weights, gram, gram_bias, bias_sq, backend, peaks=peaks, part=part,
+            factor=factored,
+        )  # fmt: skip
         torch.testing.assert_close(got_sums.double(), sums, rtol=1e-4, atol=1e-4)
         torch.testing.assert_close(got_totals.double(), totals, rtol=1e-5, atol=1e-5)
         tail_peaks = torch.empty(groups * rays)
@@ -332,42 +386,19 @@ def test_composite_head_is_the_tail_after_the_first_layers(groups, rays, samples
         torch.testing.assert_close(peaks, tail_peaks, rtol=1e-5, atol=1e-7)
     assert torch.equal(got_totals.view(groups, rays)[:, 1], torch.zeros(groups))
     half = [(w.half(), b.half()) for w, b in hidden]
-    got_sums, _ = composite_head(
-        pre.half(), group_bias, half, weights, gram.half(), gram_bias.half(), bias_sq, "triton", part=part
-    )
     scale = sums.abs().amax()
-    torch.testing.assert_close(got_sums.double() / scale, sums / scale, rtol=0, atol=2e-2)
+    for factored in (None, last_layer_factor(out_w, out_b, torch.float16)):
+        got_sums, _ = composite_head(
+            pre.half(), group_bias, half, weights, gram.half(), gram_bias.half(), bias_sq, "triton", part=part,
+            factor=factored,
+        )  # fmt: skip
+        torch.testing.assert_close(got_sums.double() / scale, sums / scale, rtol=0, atol=2e-2)
     with pytest.raises(InputError, match=r"composite_head takes pre \[R K, H\]"):
         composite_head(pre[:-1], group_bias, hidden, weights, gram, gram_bias, bias_sq, "triton")
     with pytest.raises(InputError, match="at least one hidden layer"):
         composite_head(pre, group_bias, [], weights, gram, gram_bias, bias_sq, "triton")
     with pytest.raises(InputError, match="part must be a power of two >= 16 dividing the width"):
         composite_head(pre, group_bias, hidden, weights, gram, gram_bias, bias_sq, "triton", part=8)
-
-
-@pytest.mark.parametrize(("groups", "rays", "samples", "layers", "width"), [(3, 11, 24, 2, 32), (1, 3, 130, 3, 64)])
-def test_the_streamed_head_kernel_gives_the_tile_kernels_bits(monkeypatch, groups, rays, samples, layers, width):
-    """The composite kernel's streamed loop (interpreted) does the tile kernel's products at half-width column blocks in one
-    loop over the weight tiles: the same sums, totals and peaks, bit for bit; float32 and half inputs; chosen by
-    ``streamed`` or VQFF_COMPOSITE_HEAD_KERNEL."""
-    pre, group_bias, weights, out_w, out_b, hidden = _head_inputs(
-        groups * 7 + samples, groups, rays, samples, layers, width
-    )
-    gram, gram_bias, bias_sq = out_w.T @ out_w, 2 * out_w.T @ out_b, float(out_b.square().sum())
-    for dtype in (torch.float32, torch.float16):
-        cast = [(w.to(dtype), b.to(dtype)) for w, b in hidden]
-        args = (pre.to(dtype), group_bias, cast, weights, gram.to(dtype), gram_bias.to(dtype), bias_sq, "triton")
-        tile_peaks, stream_peaks = torch.empty(groups * rays), torch.empty(groups * rays)
-        tiles = composite_head(*args, part=width // 2, peaks=tile_peaks)
-        streamed = composite_head(*args, streamed=True, peaks=stream_peaks)
-        assert torch.equal(streamed[0], tiles[0]) and torch.equal(streamed[1], tiles[1])
-        assert torch.equal(stream_peaks, tile_peaks)
-    monkeypatch.setenv("VQFF_COMPOSITE_HEAD_KERNEL", "stream")
-    by_environment = composite_head(*args)
-    assert torch.equal(by_environment[0], streamed[0])
-    monkeypatch.setenv("VQFF_COMPOSITE_HEAD_KERNEL", "fast")
-    with pytest.raises(InputError, match="VQFF_COMPOSITE_HEAD_KERNEL='fast': give 'stream' or 'tiles'"):
-        composite_head(*args)
 
 
 @pytest.mark.parametrize(("width", "part"), [(32, 16), (16, None)])
@@ -432,10 +463,13 @@ def test_composite_tail_kernel_on_cuda_at_lerf_sizes():
     gram, gram_bias, bias_sq = out_w.T @ out_w, 2 * out_w.T @ out_b, float(out_b.square().sum())
     sums, totals = _composite_tail_exact(x, weights, out_w, out_b, hidden)
     half = (hidden[0].half(), hidden[1].half())
-    for backend in ("triton", "torch"):
-        got_sums, got_totals = composite_tail(x.half(), weights, gram.half(), gram_bias.half(), bias_sq, half, backend)
+    factor = last_layer_factor(out_w, out_b, torch.float16)
+    for backend, factored, part in (("triton", None, None), ("torch", None, None), ("triton", factor, 128)):
+        got_sums, got_totals = composite_tail(
+            x.half(), weights, gram.half(), gram_bias.half(), bias_sq, half, backend, part=part, factor=factored
+        )
         cosine = torch.nn.functional.cosine_similarity(got_sums.double(), sums, dim=-1)
-        assert float(cosine.min()) > 0.9999, backend
+        assert float(cosine.min()) > 0.9999, (backend, factored is not None)
         torch.testing.assert_close(got_totals.double(), totals, rtol=2e-3, atol=2e-3)
 
 
@@ -458,17 +492,17 @@ def test_composite_head_kernel_on_cuda_at_lerf_sizes():
     sums, totals = _composite_tail_exact(x, weights, out_w, out_b, hidden[-1])
     half = [(w.half(), b.half()) for w, b in hidden]
     hopper = torch.cuda.get_device_capability()[0] >= 9  # weight tiles through tensor descriptors (TMA) there
-    runs = [("triton", False, False), ("torch", False, False), ("triton", False, True)] + [
-        ("triton", True, False)
-    ] * hopper
-    for backend, descriptors, streamed in runs:
+    factor = last_layer_factor(out_w, out_b, torch.float16)
+    runs = [("triton", False, None, None), ("torch", False, None, None), ("triton", False, factor, 128)]
+    runs += [("triton", False, factor, 64), ("triton", True, None, None), ("triton", True, factor, 128)] * hopper
+    for backend, descriptors, factored, part in runs:
         peaks = torch.empty(3 * 1000, device="cuda")
         got_sums, got_totals = composite_head(
             pre.half(), group_bias, half, weights, gram.half(), gram_bias.half(), bias_sq, backend, peaks=peaks,
-            weight_descriptors=descriptors, streamed=streamed,
+            weight_descriptors=descriptors, factor=factored, part=part,
         )  # fmt: skip
         cosine = torch.nn.functional.cosine_similarity(got_sums.double(), sums, dim=-1)
-        assert float(cosine.min()) > 0.9999, (backend, descriptors, streamed)
+        assert float(cosine.min()) > 0.9999, (backend, descriptors, factored is not None, part)
         torch.testing.assert_close(got_totals.double(), totals, rtol=2e-3, atol=2e-3)
         assert bool((peaks > 0).all()) and bool(torch.isfinite(peaks).all())
 

@@ -14,7 +14,7 @@ and :meth:`VQFFLanguageField.dino_composite` are the export's exact rewrites of 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -27,8 +27,8 @@ from nerfstudio.field_components.spatial_distortions import SpatialDistortion
 from torch import Tensor, nn
 
 from vqff_ns.fields.hash_encoding import KernelHashEncoding, use_kernel_hash_encodings
-from vqff_ns.kernels.heads import composite_head, composite_tail
-from vqff_ns.kernels.launch import KernelBackend
+from vqff_ns.kernels.heads import composite_head, composite_norms, composite_tail, last_layer_factor
+from vqff_ns.kernels.launch import KernelBackend, use_triton
 
 Implementation = Literal["auto", "tcnn", "torch"]
 KernelLayers = Literal["all", "last"]
@@ -107,6 +107,9 @@ class VQFFLanguageField(nn.Module):
         if clip_dim < 1 or dino_dim < 0:
             raise ValueError(f"clip_dim must be >= 1 and dino_dim >= 0, got {clip_dim} and {dino_dim}")
         self.register_buffer("aabb", aabb.clone().float())
+        # The CLIP head's last layer as a triangular factor, for the composite kernel's norms: the latest one, keyed
+        # by the layer's tensors and their versions (an optimizer step makes a new one). Not state: derived.
+        self._last_layer_factor: tuple[tuple, tuple[Tensor, Tensor, Tensor]] | None = None
         self.spatial_distortion = spatial_distortion
         self.clip_dim, self.dino_dim = int(clip_dim), int(dino_dim)
         self.grids = nn.ModuleList(
@@ -249,8 +252,9 @@ class VQFFLanguageField(nn.Module):
             )
             return rendered if out is None else out.copy_(rendered)
         head = _CompositeHead(
-            layers, self.feature_dim, scales, compute_dtype, features.is_cuda, kernel_backend, kernel_layers
-        )
+            layers, self.feature_dim, scales, compute_dtype, features.is_cuda, kernel_backend, kernel_layers,
+            self._clip_factor,
+        )  # fmt: skip
         if tolerance == 0.0 or num_samples == 1:
             if counts is not None:
                 counts.head_samples += num_rays * num_samples
@@ -350,6 +354,15 @@ class VQFFLanguageField(nn.Module):
             mean = torch.einsum("rk,rkh->rh", weights, x) / total.clamp_min(1e-8)
         return F.linear(mean, layers[-1].weight) + layers[-1].bias * (total / total.clamp_min(1e-8))
 
+    def _clip_factor(self, last: nn.Linear, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor]:
+        """:func:`~vqff_ns.kernels.heads.last_layer_factor` of the CLIP head's last layer in ``dtype``, computed once
+        per version of its weights (a QR in float64; the export renders every chunk with the same one)."""
+        key = (last.weight.data_ptr(), last.weight._version, last.bias.data_ptr(), last.bias._version, dtype)
+        if self._last_layer_factor is None or self._last_layer_factor[0] != key:
+            with torch.no_grad():
+                self._last_layer_factor = (key, last_layer_factor(last.weight, last.bias, dtype))
+        return self._last_layer_factor[1]
+
     @staticmethod
     def _plain_layers(head: MLP) -> nn.ModuleList | None:
         """The linear layers of a torch MLP with ReLUs between them and no skip connection or output activation
@@ -407,6 +420,7 @@ class _CompositeHead:
         on_cuda: bool,
         kernel_backend: KernelBackend,
         kernel_layers: KernelLayers,
+        factor_of: Callable[[nn.Linear, torch.dtype], tuple[Tensor, Tensor, Tensor]] | None = None,
     ) -> None:
         first, hidden, last = layers[0], layers[1:-1], layers[-1]
         self.feature_dim, self.width, self.compute_dtype = feature_dim, first.out_features, compute_dtype
@@ -431,6 +445,12 @@ class _CompositeHead:
         # On CUDA the composite kernel takes 16-bit activations: float32 heads (no autocast) take the torch route.
         self.tail_backend = kernel_backend if half or not on_cuda else "torch"
         self.fuse_all_layers = kernel_layers == "all" and bool(self.hidden)
+        # The kernel's norms from the last layer's triangular factor (VQFF_COMPOSITE_NORMS=factor) where it runs and
+        # the layer has at least as many outputs as inputs; the torch route always takes the Gram matrix.
+        self.factor = None
+        kernel_runs = use_triton(self.tail_backend, last.weight.device)
+        if factor_of is not None and kernel_runs and self.out_dim >= self.width and composite_norms() == "factor":
+            self.factor = factor_of(last, compute_dtype)
 
     def render(
         self,
@@ -456,7 +476,7 @@ class _CompositeHead:
             if pre is not None:
                 summed, totals = composite_head(
                     pre, self.first_bias[m0:m1], self.hidden, weights, self.gram,
-                    self.gram_bias, self.bias_sq, self.tail_backend, peaks=peaks,
+                    self.gram_bias, self.bias_sq, self.tail_backend, peaks=peaks, factor=self.factor,
                 )  # fmt: skip
             else:
                 x = flat.new_empty(m1 - m0, flat.shape[0], self.width)
@@ -468,8 +488,9 @@ class _CompositeHead:
                 # The last hidden layer, the norms and the weighted sum: one Triton kernel, or the torch route.
                 last_hidden = self.hidden[-1] if self.hidden else None
                 summed, totals = composite_tail(
-                    x, weights, self.gram, self.gram_bias, self.bias_sq, last_hidden, self.tail_backend, peaks=peaks
-                )
+                    x, weights, self.gram, self.gram_bias, self.bias_sq, last_hidden, self.tail_backend, peaks=peaks,
+                    factor=self.factor,
+                )  # fmt: skip
             # Divided by the ray's total (the final normalization cancels a positive scale): the input is then a
             # convex combination of 16-bit activations, so it cannot overflow float16; zero-weight rays stay zero.
             totals = totals.view(-1, 1).float()

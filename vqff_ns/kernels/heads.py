@@ -66,6 +66,28 @@ def gram_quadratic_form(
     return out
 
 
+def last_layer_factor(
+    weight: Float[Tensor, "O H"], bias: Float[Tensor, " O"], dtype: torch.dtype
+) -> tuple[Float[Tensor, "H H"], Float[Tensor, " H"], Float[Tensor, " 1"]]:
+    """The last layer ``o = W h + c`` as a triangular factor for the composite kernel's norms: with ``W = Q R``
+    (reduced QR in float64, O >= H), ``|o|^2 = |R h + d|^2 + e`` for ``d = Q^T c`` and ``e = |c|^2 - |d|^2``
+    (the part of ``c`` outside ``W``'s columns). Returns ``R^T`` (lower triangular) in ``dtype``, ``d`` and ``e``
+    (float32): the ``factor`` of :func:`composite_tail` and :func:`composite_head`.
+
+    Raises:
+        InputError: fewer outputs than inputs (no square factor), or shapes that are not a layer's.
+    """
+    if weight.ndim != 2 or bias.shape != (weight.shape[0],) or weight.shape[0] < weight.shape[1]:
+        raise InputError(
+            f"last_layer_factor takes a layer's weight [O, H] with O >= H and its bias [O], got {list(weight.shape)} "
+            f"and {list(bias.shape)}"
+        )
+    q, r = torch.linalg.qr(weight.double())
+    d = q.T @ bias.double()
+    residual = (bias.double().square().sum() - d.square().sum()).clamp_min(0.0)
+    return r.T.contiguous().to(dtype), d.float(), residual.float().reshape(1)
+
+
 def _kernel_takes(backend: KernelBackend, x: Tensor, matrices: Sequence[Tensor], kernel: str) -> bool:
     """Whether the CLIP head's Triton ``kernel`` runs on activations ``x`` [N, H] with ``matrices``: Triton runs on
     ``x``'s device (:func:`~vqff_ns.kernels.launch.use_triton`) and the kernel takes them (a power-of-two H >= 16,
@@ -129,6 +151,7 @@ def composite_tail(
     peaks: Float[Tensor, " G"] | None = None,
     part: int | None = None,
     weight_descriptors: bool | None = None,
+    factor: tuple[Tensor, Tensor, Tensor] | None = None,
 ) -> tuple[Float[Tensor, "G H"], Float[Tensor, " G"]]:
     """The CLIP composite's tail in one pass over the activations (``VQFFLanguageField.clip_composite``): for rows
     ``x`` = G groups (scales) x R rays x K samples of hidden activations, optionally the last hidden layer
@@ -155,6 +178,9 @@ def composite_tail(
             or H if smaller): a layer is (H / part)^2 tile products.
         weight_descriptors: the Triton kernel loads the weight tiles through tensor descriptors (the tensor memory
             accelerator: Hopper or newer on CUDA) rather than pointers; default :func:`composite_weight_descriptors`.
+        factor: the same last layer as :func:`last_layer_factor`'s (R^T, d, e): the Triton kernel then takes each
+            norm as ``sqrt(|h R^T + d|^2 + e)``, a sum of squares, and skips R^T's zero blocks (with ``part < H``);
+            the torch route uses ``gram`` either way (the CPU's bits do not change).
 
     Returns:
         sums [G R, H] and totals [G R], float32.
@@ -184,6 +210,7 @@ def composite_tail(
     return _composite(
         x, None, hidden_t, hidden_bias, int(hidden is not None), weights, gram, gram_bias, bias_sq, groups,
         num_rays * samples * width, blocks, "VQFF_COMPOSITE_BLOCKS", peaks, part, weight_descriptors,
+        _checked_factor(factor, width, x),
     )  # fmt: skip
 
 
@@ -219,7 +246,7 @@ def composite_head(
     peaks: Float[Tensor, " G"] | None = None,
     part: int | None = None,
     weight_descriptors: bool | None = None,
-    streamed: bool | None = None,
+    factor: tuple[Tensor, Tensor, Tensor] | None = None,
 ) -> tuple[Float[Tensor, "G H"], Float[Tensor, " G"]]:
     """The CLIP composite from the first layer's products on (``VQFFLanguageField.clip_composite``): for
     ``pre`` = the first layer's per-sample products ``W_f f`` of R rays x K samples (rows ordered (ray, sample)),
@@ -237,11 +264,7 @@ def composite_head(
         weights, gram, gram_bias, bias_sq, backend, peaks: as :func:`composite_tail`.
         blocks: as :func:`composite_tail`'s (default: ``VQFF_COMPOSITE_HEAD_BLOCKS`` if set, else
             :data:`COMPOSITE_BLOCKS`).
-        part, weight_descriptors: as :func:`composite_tail`'s.
-        streamed: run the composite kernel's streamed loop instead (the weight tiles in one pipelined loop,
-            half-width column blocks; ``part`` and ``weight_descriptors`` do not apply); None:
-            ``VQFF_COMPOSITE_HEAD_KERNEL=stream`` if set (opt-in: not yet timed on a GPU; widths of at least 32,
-            narrower heads take the tile kernel).
+        part, weight_descriptors, factor: as :func:`composite_tail`'s.
 
     Returns:
         sums [G R, H] and totals [G R] (group-major), float32.
@@ -271,38 +294,65 @@ def composite_head(
         return composite_head_reference(pre, group_bias, hidden, weights, gram, gram_bias, bias_sq, peaks)
     hidden_t = torch.stack([w for w, _ in hidden])
     hidden_bias = torch.stack([b for _, b in hidden])
-    if _head_streamed(streamed) and width >= 32:  # G after the hidden layers, half-width blocks, pointer loads
-        hidden_t = torch.cat([hidden_t, gram[None].to(hidden_t.dtype)])
-        part, weight_descriptors, streamed = width // 2, False, True
-    else:
-        streamed = False
     return _composite(
         pre, group_bias, hidden_t, hidden_bias, len(hidden), weights, gram, gram_bias, bias_sq, groups, 0, blocks,
-        "VQFF_COMPOSITE_HEAD_BLOCKS", peaks, part, weight_descriptors, streamed,
+        "VQFF_COMPOSITE_HEAD_BLOCKS", peaks, part, weight_descriptors, _checked_factor(factor, width, pre),
     )  # fmt: skip
 
 
-def _head_streamed(asked: bool | None) -> bool:
-    """``asked``, else ``VQFF_COMPOSITE_HEAD_KERNEL`` (``stream`` or ``tiles``, the default).
+def _checked_factor(
+    factor: tuple[Tensor, Tensor, Tensor] | None, width: int, x: Tensor
+) -> tuple[Tensor, Tensor, Tensor] | None:
+    """``factor`` (:func:`last_layer_factor`'s) checked against the activations ``x`` of ``width`` columns.
 
     Raises:
-        InputError: another value of ``VQFF_COMPOSITE_HEAD_KERNEL``.
+        InputError: shapes, dtype or device that are not a factor of this layer's.
     """
-    if asked is not None:
-        return bool(asked)
-    text = os.environ.get("VQFF_COMPOSITE_HEAD_KERNEL", "").strip().lower()
-    if text not in ("", "stream", "tiles"):
-        raise InputError(f"VQFF_COMPOSITE_HEAD_KERNEL={text!r}: give 'stream' or 'tiles'")
-    return text == "stream"
+    if factor is None:
+        return None
+    factor_t, d, residual = factor
+    if (
+        factor_t.shape != (width, width)
+        or factor_t.dtype != x.dtype
+        or d.shape != (width,)
+        or residual.numel() != 1
+        or any(t.device != x.device for t in factor)
+    ):
+        raise InputError(
+            f"factor takes last_layer_factor's (R^T [H, H] in the activations' dtype, d [H], e [1]) on their device "
+            f"for H = {width}, {x.dtype}, {x.device}; got {list(factor_t.shape)} {factor_t.dtype}, {list(d.shape)}, "
+            f"{list(residual.shape)} on {factor_t.device}"
+        )
+    return factor
+
+
+def composite_norms() -> str:
+    """How the composite kernel takes the output norms by default: ``VQFF_COMPOSITE_NORMS`` (``gram``: the Gram
+    matrix's quadratic form; ``factor``: the last layer's triangular factor, :func:`last_layer_factor`) if set, else
+    :data:`COMPOSITE_NORMS`.
+
+    Raises:
+        InputError: another value of ``VQFF_COMPOSITE_NORMS``.
+    """
+    text = os.environ.get("VQFF_COMPOSITE_NORMS", "").strip().lower()
+    if text not in ("", "gram", "factor"):
+        raise InputError(f"VQFF_COMPOSITE_NORMS={text!r}: give 'gram' or 'factor'")
+    return text or COMPOSITE_NORMS
 
 
 def _column_part(width: int, part: int | None) -> int:
-    """The composite kernel's column block: ``part`` (default :data:`COMPOSITE_PART`) capped at ``width``.
+    """The composite kernel's column block: ``part`` (default ``VQFF_COMPOSITE_PART`` if set, else
+    :data:`COMPOSITE_PART`) capped at ``width``.
 
     Raises:
         InputError: not a power of two >= 16 dividing ``width``.
     """
-    part = min(width, COMPOSITE_PART if part is None else part)
+    if part is None:
+        text = os.environ.get("VQFF_COMPOSITE_PART", "").strip()
+        if text and not text.isdigit():
+            raise InputError(f"VQFF_COMPOSITE_PART={text!r}: give the column block, e.g. 128")
+        part = int(text) if text else COMPOSITE_PART
+    part = min(width, part)
     if part < 16 or part & (part - 1) or width % part:
         raise InputError(
             f"the composite kernel's part must be a power of two >= 16 dividing the width {width}, got {part}"
@@ -327,18 +377,20 @@ def _composite(
     peaks: Tensor | None,
     part: int,
     weight_descriptors: bool | None,
-    streamed: bool = False,
+    factor: tuple[Tensor, Tensor, Tensor] | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Launches ``heads_triton.composite_kernel`` over (ray blocks, groups) for :func:`composite_tail` (each group's
     rows ``group_stride`` elements apart) and :func:`composite_head` (stride 0: the groups share ``x``, each adds its
-    ``group_bias`` before a ReLU); ``hidden_t`` / ``hidden_bias`` stack the ``num_hidden`` layers (``streamed``:
-    the kernel's streamed loop, ``G`` stacked after them, default configurations :data:`COMPOSITE_STREAM_BLOCKS`)."""
+    ``group_bias`` before a ReLU); ``hidden_t`` / ``hidden_bias`` stack the ``num_hidden`` layers; with
+    ``factor`` the norms come from it instead of ``gram``, ``gram_bias`` and ``bias_sq``."""
     from vqff_ns.kernels import heads_triton
 
     num_rays, samples = weights.shape
     width = x.shape[1]
     sums = torch.empty(groups * num_rays, width, dtype=torch.float32, device=x.device)
     totals = torch.empty(groups * num_rays, dtype=torch.float32, device=x.device)
+    if factor is not None:
+        gram, gram_bias, bias_sq = factor
     x, gram, gram_bias = x.contiguous(), gram.contiguous(), gram_bias.contiguous()
     hidden_t, hidden_bias = hidden_t.contiguous(), hidden_bias.contiguous()
     has_group_bias = group_bias is not None
@@ -346,7 +398,7 @@ def _composite(
     weights = weights.float().contiguous()
     bias_sq = torch.as_tensor(bias_sq, dtype=torch.float32, device=x.device).reshape(1)
     kernel = compiled(heads_triton.composite_kernel, x.device)
-    descriptors = not streamed and composite_weight_descriptors(x.device, weight_descriptors)
+    descriptors = composite_weight_descriptors(x.device, weight_descriptors)
     hidden_w, gram_w = hidden_t, gram
     if descriptors:  # [part, part] tiles of the stacked hidden W^T [num_hidden H, H] and of G
         from triton.tools.tensor_descriptor import TensorDescriptor
@@ -360,12 +412,10 @@ def _composite(
             totals if peaks is None else peaks, bias_sq, num_rays, group_stride, width=width, part=part,
             samples=samples, num_hidden=num_hidden, rays_per_block=rays_per_block, block_rays=block_rays,
             block_rows=block_rows, has_group_bias=has_group_bias, has_peaks=peaks is not None,
-            weight_descriptors=descriptors, streamed=streamed, stages=max(1, extra.get("num_stages", 1)), **extra,
+            weight_descriptors=descriptors, factored=factor is not None, **extra,
         )  # fmt: skip
 
     if groups:
-        if streamed:
-            blocks = blocks or _blocks_from_environment(variable) or COMPOSITE_STREAM_BLOCKS
         _launch_by_rays(launch, samples, x.device, blocks, variable)
     return sums, totals
 
@@ -428,8 +478,8 @@ COMPOSITE_BLOCKS: tuple[tuple[int, int, int], ...] = ((128, 8, 1), (64, 4, 1))
 take (:data:`_UNFIT_CONFIGURATION`) falls back to the next."""
 
 
-COMPOSITE_STREAM_BLOCKS: tuple[tuple[int, int, int], ...] = ((128, 8, 3), (128, 8, 2), (128, 8, 1), (64, 4, 1))
-"""(rows, warps, stages) of the streamed head kernel, tried in order; its stages are the weight tiles in flight."""
+COMPOSITE_NORMS = "gram"
+"""The composite kernel's output norms by default (:func:`composite_norms`)."""
 
 
 COMPOSITE_WEIGHT_DESCRIPTORS = False

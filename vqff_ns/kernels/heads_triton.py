@@ -59,8 +59,7 @@ def composite_kernel(
     has_group_bias: tl.constexpr,
     has_peaks: tl.constexpr,
     weight_descriptors: tl.constexpr = False,
-    streamed: tl.constexpr = False,
-    stages: tl.constexpr = 1,
+    factored: tl.constexpr = False,
 ):
     """Program (ray block, group): ``rays_per_block`` whole rays (``samples`` rows each) of the group's activations
     ``x`` (at ``x_ptr + group * group_stride``; 0: the groups share them), with ``has_group_bias`` the group's bias
@@ -72,15 +71,14 @@ def composite_kernel(
     products of [rows, part] x [part, part] tiles, so with ``part < width`` no [width, width] matrix is held in
     registers (at width 256, a whole one is 64 registers a thread beside the accumulator's 128).
 
+    With ``factored`` the norms come from the last layer's triangular factor instead: ``gram`` is ``R^T`` (lower
+    triangular, ``W = Q R``), ``gram_bias`` ``d = Q^T c`` and ``bias_sq`` ``|c|^2 - |d|^2``, each row's
+    ``|o|^2 = |h R^T + d|^2 + |c|^2 - |d|^2`` (a sum of squares), and the (parts - 1) parts / 2 blocks of ``R^T``
+    above its diagonal, zero, are not multiplied.
+
     With ``weight_descriptors`` the hidden layers' stacked ``W^T`` [num_hidden H, H] and ``G`` [H, H] come as tensor
     descriptors of [part, part] blocks (the launcher's ``TensorDescriptor``s): the tensor memory accelerator loads
-    their tiles straight into shared memory (Hopper and newer) instead of through registers.
-
-    With ``streamed`` (the head: ``has_group_bias``, ``part = width / 2``, pointer loads) ``hidden_t`` stacks ``G``
-    after the hidden layers' ``W^T`` ([num_hidden + 1, H, H]; ``gram_ptr`` is not read) and the layers and the norms
-    run as one loop over their 4 (num_hidden + 1) tiles, so that Triton's pipeliner loads the next tiles (``stages``)
-    while the tensor cores work on the current one; each layer's first output block is held until its second is
-    done, then both are swapped in. The same products and sums as the tile loops."""
+    their tiles straight into shared memory (Hopper and newer) instead of through registers."""
     group = tl.program_id(1).to(tl.int64)
     first_ray = tl.program_id(0).to(tl.int64) * rays_per_block
     local = tl.arange(0, block_rows)
@@ -100,58 +98,37 @@ def composite_kernel(
             x = tl.maximum(x, 0.0).to(dtype)
         h = h + (x,)
     blocks = cols[:, None] * width + cols[None, :]  # one [part, part] tile of a [width, width] matrix
-    if streamed:  # parts == 2
-        h0, h1 = h[0], h[1]
-        next0 = h0  # a layer's first output block, until its second is done
-        acc = tl.full((block_rows, part), 0.0, tl.float32)
-        squared = tl.full((block_rows,), 0.0, tl.float32)
-        for t in tl.range(0, 4 * (num_hidden + 1), num_stages=stages):
-            matrix = t // 4  # the hidden layers' W^T, then G
-            j = (t // 2) % 2  # the output's column block
-            k = t % 2  # the input's column block
-            tile = tl.load(hidden_t_ptr + (matrix * width + k * part) * width + j * part + blocks)
-            acc = tl.dot(tl.where(k == 0, h0, h1), tile, tl.where(k == 0, 0.0, acc))
-            if k == 1:
-                if matrix < num_hidden:
-                    bias = tl.load(hidden_bias_ptr + matrix * width + j * part + cols).to(tl.float32)
-                    layer_out = tl.maximum(acc + bias[None, :], 0.0).to(dtype)
-                    if j == 0:
-                        next0 = layer_out
-                    else:
-                        h0, h1 = next0, layer_out
-                else:  # G: each column block of G h goes into the norms at once
-                    gh = acc + tl.load(gram_bias_ptr + j * part + cols).to(tl.float32)[None, :]
-                    squared += tl.reduce(gh * tl.where(j == 0, h0, h1).to(tl.float32), 1, _sum_combine)
-        h = (h0, h1)
-    else:
-        for layer in range(num_hidden):  # a loop, not unrolled: the compiler keeps fewer tiles live
-            out = ()
-            for j in tl.static_range(parts):
-                for i in tl.static_range(parts):
-                    row = layer * width + i * part  # the tile's first row in the stacked [num_hidden H, H]
-                    if weight_descriptors:
-                        tile = hidden_t_ptr.load([row, j * part])
-                    else:
-                        tile = tl.load(hidden_t_ptr + row * width + j * part + blocks)
-                    if i == 0:
-                        a = tl.dot(h[0], tile)
-                    else:
-                        a = tl.dot(h[i], tile, a)
-                a += tl.load(hidden_bias_ptr + layer * width + j * part + cols).to(tl.float32)[None, :]
-                out = out + (tl.maximum(a, 0.0).to(dtype),)
-            h = out
-        squared = tl.full((block_rows,), 0.0, tl.float32)
-        for j in tl.static_range(parts):  # each column block of G h goes into the norms at once (is not held)
+    for layer in range(num_hidden):  # a loop, not unrolled: the compiler keeps fewer tiles live
+        out = ()
+        for j in tl.static_range(parts):
             for i in tl.static_range(parts):
+                row = layer * width + i * part  # the tile's first row in the stacked [num_hidden H, H]
                 if weight_descriptors:
-                    tile = gram_ptr.load([i * part, j * part])
+                    tile = hidden_t_ptr.load([row, j * part])
                 else:
-                    tile = tl.load(gram_ptr + i * part * width + j * part + blocks)
+                    tile = tl.load(hidden_t_ptr + row * width + j * part + blocks)
                 if i == 0:
-                    gh = tl.dot(h[0], tile)
+                    a = tl.dot(h[0], tile)
                 else:
-                    gh = tl.dot(h[i], tile, gh)
-            gh += tl.load(gram_bias_ptr + j * part + cols).to(tl.float32)[None, :]
+                    a = tl.dot(h[i], tile, a)
+            a += tl.load(hidden_bias_ptr + layer * width + j * part + cols).to(tl.float32)[None, :]
+            out = out + (tl.maximum(a, 0.0).to(dtype),)
+        h = out
+    squared = tl.full((block_rows,), 0.0, tl.float32)
+    for j in tl.static_range(parts):  # each column block of G h (R h) goes into the norms at once (is not held)
+        for i in tl.static_range(j * factored, parts):  # factored: R^T's blocks above the diagonal are zero
+            if weight_descriptors:
+                tile = gram_ptr.load([i * part, j * part])
+            else:
+                tile = tl.load(gram_ptr + i * part * width + j * part + blocks)
+            if i == j * factored:
+                gh = tl.dot(h[i], tile)
+            else:
+                gh = tl.dot(h[i], tile, gh)
+        gh += tl.load(gram_bias_ptr + j * part + cols).to(tl.float32)[None, :]
+        if factored:
+            squared += tl.reduce(gh * gh, 1, _sum_combine)
+        else:
             squared += tl.reduce(gh * h[j].to(tl.float32), 1, _sum_combine)
     norms = tl.sqrt(tl.maximum(squared + tl.load(bias_sq_ptr), 1e-24))
     sample = local - ray_of_row * samples
