@@ -37,18 +37,15 @@ from vqff_ns.kernels.heads import (
 
 CONFIGS = [(128, 8, 2), (128, 8, 1), (128, 4, 2), (64, 4, 2), (64, 8, 2), (64, 4, 3), (32, 4, 2)]
 HEAD_RUNS = [  # (column block, launch configuration, weight tiles through tensor descriptors, triangular factor)
+    (COMPOSITE_PART, (128, 8, 1), False, True),
     (COMPOSITE_PART, (128, 8, 1), False, False),
-    (128, (128, 8, 1), False, False),
-    (128, (128, 8, 1), False, True),
-    (64, (128, 8, 1), False, False),
+    (256, (128, 8, 1), False, False),
     (64, (128, 8, 1), False, True),
-    (128, (64, 4, 1), False, False),
     (128, (64, 4, 1), False, True),
-    (64, (64, 4, 1), False, False),
-    (64, (64, 4, 1), False, True),
-    (COMPOSITE_PART, (128, 8, 1), True, False),
+    (256, (128, 8, 1), True, False),
+    (128, (128, 8, 1), True, True),
+    (128, (128, 8, 1), True, False),
     (128, (64, 4, 1), True, True),
-    (64, (64, 4, 1), True, True),
 ]
 """composite_head's (column block, launch configuration, descriptors, factor) runs timed: 128 rows on 8 warps (one
 program an SM) and 64 rows on 4 warps (two an SM at 128 or 64 columns: ``kernel_registers.py``), the norms from the
@@ -216,7 +213,7 @@ def bench_head(args, report: dict, tail_blocks, gram, gram_bias, bias_sq, factor
         entry = {"route": "composite_head", "config": config, "part": part, "weight_descriptors": descriptors}
         entry["factored"] = factored
         runs.append(timed(entry, lambda c=config, p=part, d=descriptors, f=factored: fused(c, p, d, f)))
-        default = part == COMPOSITE_PART and not descriptors and not factored
+        default = part == COMPOSITE_PART and not descriptors and factored
         if default and "ms" in entry and (best is None or entry["ms"] < best[1]):
             best = (config, entry["ms"])
     report["head"] = {"flop_per_pass": flop, "runs": runs}

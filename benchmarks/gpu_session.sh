@@ -157,9 +157,10 @@ speed-norms)
     # matrix's norms vs the last layer's triangular factor), a time-boxed run, then its render (timing, 20 views back
     # to back, guard) and the lossless export twice (the first of a process is its warm-up) with the defaults and
     # with the bench's fastest pointer-load configuration (VQFF_COMPOSITE_PART / _HEAD_BLOCKS / _NORMS).
+    # CANDIDATE (e.g. VQFF_COMPOSITE_WEIGHT_LOADS=descriptors) replaces the bench's fastest; SKIP_KERNEL_TESTS=1.
     start_deadline "${SESSION_S:-540}"
-    timeout "$(left 60)" python3 -m pytest -q -p no:cacheprovider tests/test_kernels.py -m gpu -k composite \
-        >"$OUT/kernel_tests.log" 2>&1; tail -1 "$OUT/kernel_tests.log"
+    [ -n "${SKIP_KERNEL_TESTS:-}" ] || timeout "$(left 60)" python3 -m pytest -q -p no:cacheprovider \
+        tests/test_kernels.py -m gpu -k composite >"$OUT/kernel_tests.log" 2>&1; tail -1 "$OUT/kernel_tests.log"
     timeout "$(left 110)" python3 benchmarks/composite_kernel_bench.py --head-only \
         --output "$OUT/composite_kernel_bench.json" 2>"$OUT/composite_bench.log" | cut -c1-220
     best=$(python3 -c "
@@ -172,7 +173,9 @@ print(r['part'], ','.join(map(str, r['config'])), 'factor' if r.get('factored') 
     echo "fastest head run: ${best:-none}"
     timeboxed_lerf_run
     for variant in default candidate; do
-        if [ "$variant" = candidate ]; then
+        if [ "$variant" = candidate ] && [ -n "${CANDIDATE:-}" ]; then
+            export "${CANDIDATE?}"
+        elif [ "$variant" = candidate ]; then
             [ -n "$best" ] || break
             read -r part config norms <<<"$best"
             export VQFF_COMPOSITE_PART=$part VQFF_COMPOSITE_HEAD_BLOCKS="$config;128,8,1;64,4,1" VQFF_COMPOSITE_NORMS=$norms
@@ -184,7 +187,7 @@ print(r['part'], ','.join(map(str, r['config'])), 'factor' if r.get('factored') 
             --load-config "$cfg" --downscale 1 --render-frames 1 --repeats 1 --presets lossless lossless \
             --work-dir /tmp/export_$variant --output "$OUT/export_$variant.json" --quiet 2>"$OUT/export_$variant.log" | head -6
     done
-    unset VQFF_COMPOSITE_PART VQFF_COMPOSITE_HEAD_BLOCKS VQFF_COMPOSITE_NORMS
+    unset VQFF_COMPOSITE_PART VQFF_COMPOSITE_HEAD_BLOCKS VQFF_COMPOSITE_NORMS VQFF_COMPOSITE_WEIGHT_LOADS
     (cd "$OUT" && tar cf logs.tar ./*.log && rm -f ./*.log)
     ;;
 speed-split)

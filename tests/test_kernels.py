@@ -244,10 +244,12 @@ def test_clip_composite_with_the_triton_norms_equals_the_torch_one(monkeypatch, 
     assert last.out_features >= last.in_features
     with torch.no_grad():
         expected = field.clip_composite(features, weights, scales, kernel_backend="torch", kernel_layers=kernel_layers)
+        assert field._last_layer_factor is None  # the torch route takes the Gram matrix
+        monkeypatch.setenv("VQFF_COMPOSITE_NORMS", "gram")
         got = field.clip_composite(features, weights, scales, kernel_backend="triton", kernel_layers=kernel_layers)
         torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
         assert field._last_layer_factor is None
-        monkeypatch.setenv("VQFF_COMPOSITE_NORMS", "factor")
+        monkeypatch.delenv("VQFF_COMPOSITE_NORMS")  # the default: the factor
         factored = field.clip_composite(features, weights, scales, kernel_backend="triton", kernel_layers=kernel_layers)
         torch.testing.assert_close(factored, expected, rtol=1e-5, atol=1e-6)
         made = field._last_layer_factor[1]

@@ -5,6 +5,8 @@ For a linear last layer ``o = W h + c``, ``|o|^2 = h . (G h + g) + |c|^2`` with 
 hidden layer, those norms and each ray's weighted sum of the unit outputs' inputs in one pass, and
 :func:`composite_head` every hidden layer from the first layer's per-sample products on. Both launch one Triton
 kernel (``heads_triton.composite_kernel``), whose activations stay in registers (as column blocks of ``part``).
+Given the last layer's triangular factor (:func:`last_layer_factor`: ``W = Q R``, ``|o|^2 = |R h + d|^2 + e``), the
+kernel takes the norms as that sum of squares instead, skipping ``R^T``'s zero blocks.
 """
 
 from __future__ import annotations
@@ -466,20 +468,23 @@ _UNFIT_CONFIGURATION = ("OutOfResources", "PTXASError")
 """Triton's errors for a launch configuration the GPU cannot take: more shared memory than it has, or (ptxas) fewer
 registers a thread than an instruction needs (e.g. 256 rows on 16 warps with whole matrices)."""
 
-COMPOSITE_PART = 256
-"""The composite kernel's column block, capped at the width: whole matrices, one tile product a layer. Smaller blocks
-hold less in registers (at width 256, 64-column blocks leave ptxas no spills for sm_90 where whole matrices spill 16 B
-a thread in the head and 336 B in the tail: ``benchmarks/kernel_registers.py``) but Triton waits for each of their
-tile products (32 waits vs 2), and on an H200 that cost more than the spills (``composite_kernel_bench.py``: the head
-6.98 ms at 64 columns vs 6.21 whole)."""
+COMPOSITE_PART = 128
+"""The composite kernel's column block, capped at the width: at width 256 two blocks, four tile products a layer
+(which the triangular factor's norms need to skip R^T's zero block). On an H100 (``composite_kernel_bench.py``,
+docs/benchmarks.md "Session 18") the head took 6.12 ms a pass at 128 columns, 6.28 with whole matrices and 7.01 at
+64 (Triton waits for each tile product: 32 waits vs 8 vs 2); with the factor's norms 5.83 ms at 128 (6.47 at 64).
+Compiled for sm_90 the head spills 4 B a thread at 128 columns, none with the factor, 16 B with whole matrices
+(``benchmarks/kernel_registers.py``)."""
 
 COMPOSITE_BLOCKS: tuple[tuple[int, int, int], ...] = ((128, 8, 1), (64, 4, 1))
 """(rows, warps, stages) per program of the composite kernel on CUDA, tried in order: a configuration the GPU cannot
 take (:data:`_UNFIT_CONFIGURATION`) falls back to the next."""
 
 
-COMPOSITE_NORMS = "gram"
-"""The composite kernel's output norms by default (:func:`composite_norms`)."""
+COMPOSITE_NORMS = "factor"
+"""The composite kernel's output norms by default (:func:`composite_norms`): the last layer's triangular factor,
+5% faster than the Gram matrix's quadratic form at 128 columns on an H100 (the render 140.7 vs 146.5 ms a view,
+the guard passed: CLIP min cosine 0.99999897), and a sum of squares (no cancellation between its terms)."""
 
 
 COMPOSITE_WEIGHT_DESCRIPTORS = False
