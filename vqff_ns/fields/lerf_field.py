@@ -187,8 +187,10 @@ class VQFFLanguageField(nn.Module):
         - the scale is one input of the first layer, ``W [f; s] + b = (W_f f + b) + w_s s``: ``W_f f + b`` runs once
           per sample and each scale only adds ``w_s s`` before the first activation;
         - the last layer is linear, ``o = W h + c``, so a sample's norm is ``sqrt(h.(G h + 2 W^T c) + |c|^2)`` with
-          ``G = W^T W`` (an H x H product instead of the D x H layer), and the weighted sum of unit outputs is
-          ``W (sum_k a_k h_k) + c sum_k a_k`` with ``a_k = w_k / |o_k|``: the last layer runs once per ray and scale;
+          ``G = W^T W`` (an H x H product instead of the D x H layer; the Triton kernel takes ``W``'s triangular
+          factor instead, ``|R h + d|^2 + e``: :func:`~vqff_ns.kernels.heads.last_layer_factor`), and the weighted
+          sum of unit outputs is ``W (sum_k a_k h_k) + c sum_k a_k`` with ``a_k = w_k / |o_k|``: the last layer runs
+          once per ray and scale;
         - ``a`` is divided by its largest entry per ray and scale (the final normalization cancels it), so small
           weights cannot underflow in a half-precision composite.
 
