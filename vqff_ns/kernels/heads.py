@@ -482,9 +482,10 @@ take (:data:`_UNFIT_CONFIGURATION`) falls back to the next."""
 
 
 COMPOSITE_NORMS = "factor"
-"""The composite kernel's output norms by default (:func:`composite_norms`): the last layer's triangular factor,
-5% faster than the Gram matrix's quadratic form at 128 columns on an H100 (the render 140.7 vs 146.5 ms a view,
-the guard passed: CLIP min cosine 0.99999897), and a sum of squares (no cancellation between its terms)."""
+"""The composite kernel's output norms by default (:func:`composite_norms`): the last layer's triangular factor, a
+sum of squares (no cancellation between its terms). On an H100 the head took 5.83 ms a pass with it against 6.12
+with the Gram matrix at 128 columns; with both defaults the render took 140.7 ms a view against 146.5 with the old
+ones (whole matrices, Gram), within the guard (CLIP min cosine 0.99999897)."""
 
 
 COMPOSITE_WEIGHT_DESCRIPTORS = False
