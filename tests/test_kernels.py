@@ -344,7 +344,7 @@ def test_composite_tail_is_the_weighted_sum_of_unit_outputs(groups, rays, sample
 
 def _head_inputs(seed, groups, rays, samples, layers, width):
     """composite_head's inputs, random: first-layer products, group biases, weights (zeros, one zero-weight ray), the
-    last layer (40 outputs) and the hidden layers (W^T, b)."""
+    last layer (72 outputs: a square triangular factor up to width 64) and the hidden layers (W^T, b)."""
     g = torch.Generator().manual_seed(seed)
     pre = torch.randn(rays * samples, width, generator=g)
     group_bias = torch.randn(groups, width, generator=g)
